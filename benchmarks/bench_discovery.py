@@ -1,0 +1,256 @@
+"""Discovery benchmark: iteration speed, recovery of planted rewards, gplearn beside us, noise.
+
+    python benchmarks/bench_discovery.py --json benchmarks/results/discovery.json
+
+* speed — one generator iteration (sample 256 + evaluate on 10^4 samples + update), split
+  into sampling, evaluation and update (median of ``--speed-iterations``);
+* recovery — every planted expression of :data:`PLANTED_HOPPER` over real Hopper-v5
+  transitions, searched flat and hierarchical with ``--budget`` seconds each; recovered
+  means R >= 0.999 on held-out samples or sympy equivalence with the planted tree; the
+  time to recovery is when the best tree first met that;
+* gplearn — ``SymbolicRegressor`` (standing for the paper's PPO-GP) on the same data with
+  the same wall-clock budget, given our logic operators as custom functions;
+* noise — the suite again with Gaussian noise on the cost (paper, section 4.4.4): with
+  probability ``--noise-p`` per sample, noise of std = RMS(c); recovery is checked
+  against the clean held-out cost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from iil_studio.discovery import CostDataset, DiscoveryConfig
+from iil_studio.discovery.planted import PLANTED_HOPPER, add_noise, collect_transitions, planted_dataset
+from iil_studio.discovery.search import Discovery
+from iil_studio.discovery.training_signal import fit_metrics
+from iil_studio.symbolic.evaluate import evaluate
+from iil_studio.symbolic.text import equivalent, to_infix
+from iil_studio.symbolic.tree import Tree, as_tree
+
+RECOVERED_R = 0.999
+
+
+def bench_speed(X: np.ndarray, iterations: int, mode: str) -> dict:
+    """Median seconds of sampling, evaluation and update per iteration."""
+    ds, _ = planted_dataset(PLANTED_HOPPER[7], X)
+    search = Discovery(ds, DiscoveryConfig(mode=mode, holdout=0.0, max_samples=10_000, seed=0))
+    times: dict[str, list[float]] = {"sample": [], "evaluate": [], "update": [], "total": []}
+    if mode == "flat":
+        lvl = search.flat
+        for i in range(iterations + 2):
+            t0 = time.perf_counter()
+            batch, trees = lvl.sample(256, search.rng)
+            t1 = time.perf_counter()
+            r = search._score(trees[0])
+            t2 = time.perf_counter()
+            lvl.pg.step(batch, r[None, :])
+            t3 = time.perf_counter()
+            if i >= 2:  # the first iterations pay for JIT compilation
+                for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+                    times[k].append(v)
+    else:
+        for i in range(iterations + 2):
+            t0 = time.perf_counter()
+            search._hierarchical_iteration()
+            if i >= 2:
+                times["total"].append(time.perf_counter() - t0)
+        del times["sample"], times["evaluate"], times["update"]
+    return {k: statistics.median(v) for k, v in times.items()} | {"samples": search.fit_data.n, "mode": mode}
+
+
+def _recovered(tree: Tree, planted: Tree, heldout: CostDataset) -> tuple[bool, float]:
+    r = fit_metrics(evaluate(tree, heldout.X), heldout.cost).r
+    if r >= RECOVERED_R:
+        return True, r
+    return bool(equivalent(tree, planted)), r
+
+
+def run_ours(ds: CostDataset, planted: Tree, clean_heldout: CostDataset, mode: str, budget: float, seed: int) -> dict:
+    """One search; stops as soon as the best tree counts as recovered."""
+    search = Discovery(ds, DiscoveryConfig(mode=mode, budget_seconds=budget, seed=seed))
+    found: dict = {}
+    last = {"key": None}
+
+    def cb(p) -> bool:
+        key = as_tree(p.best)
+        if key != last["key"]:
+            last["key"] = key
+            ok, _ = _recovered(key, planted, clean_heldout)
+            if ok:
+                found["time"] = p.elapsed
+                return False
+        return True
+
+    stopped = search.run(callback=cb)
+    best = as_tree(search.best)
+    ok, r = _recovered(best, planted, clean_heldout)
+    return {
+        "recovered": ok,
+        "time": found.get("time", search.elapsed if ok else None),
+        "heldout_r": r,
+        "best": to_infix(best, ds.inputs),
+        "iterations": search.iteration,
+        "stopped": stopped,
+    }
+
+
+def _gp_functions():
+    from gplearn.functions import make_function
+
+    def w(fn, name, arity):
+        def safe(*a):
+            with np.errstate(all="ignore"):
+                out = fn(*a)
+            return np.where(np.isfinite(out), out, 0.0)
+
+        return make_function(function=safe, name=name, arity=arity, wrap=False)
+
+    return [
+        "add",
+        "sub",
+        "mul",
+        "div",
+        "sqrt",
+        "log",
+        "abs",
+        "neg",
+        "inv",
+        "max",
+        "min",
+        "sin",
+        "cos",
+        "tan",
+        w(np.tanh, "tanh", 1),
+        w(lambda a: np.exp(np.minimum(a, 80.0)), "exp", 1),
+        w(lambda a: a * a, "n2", 1),
+        w(lambda a: (a > 0).astype(float), "is_positive", 1),
+        w(lambda a: (a < 0).astype(float), "is_negative", 1),
+        w(lambda a, b: (a > b).astype(float), "greater_than", 2),
+        w(lambda a, b: (a < b).astype(float), "smaller_than", 2),
+        w(lambda a, b, c: np.where(c > 0, a, b), "if_then_else", 3),
+        w(lambda a: a * 10.0, "mult_by_10", 1),
+        w(lambda a: a / 10.0, "div_by_10", 1),
+    ]
+
+
+def run_gplearn(ds: CostDataset, clean_heldout: CostDataset, budget: float, seed: int) -> dict:
+    """gplearn, one generation at a time (warm start) until the wall-clock budget is spent."""
+    from gplearn.genetic import SymbolicRegressor
+
+    X, y = ds.X, ds.cost
+    idx = np.random.default_rng(seed).permutation(ds.n)[:10_000]
+    X, y = X[idx], y[idx]
+    model = SymbolicRegressor(
+        population_size=1000,
+        generations=1,
+        function_set=_gp_functions(),
+        const_range=(-1.0, 1.0),
+        parsimony_coefficient=0.001,
+        random_state=seed,
+        n_jobs=1,
+        warm_start=True,
+        metric="rmse",
+    )
+    t0 = time.perf_counter()
+    gen = 0
+    found_at = None
+    r = -math.inf
+    while time.perf_counter() - t0 < budget:
+        gen += 1
+        model.set_params(generations=gen)
+        model.fit(X, y)
+        with np.errstate(all="ignore"):
+            pred = model.predict(clean_heldout.X)
+        r = fit_metrics(np.where(np.isfinite(pred), pred, 0.0), clean_heldout.cost).r
+        if r >= RECOVERED_R:
+            found_at = time.perf_counter() - t0
+            break
+    return {
+        "recovered": found_at is not None,
+        "time": found_at,
+        "heldout_r": r,
+        "best": str(model._program),
+        "generations": gen,
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument("--budget", type=float, default=60.0, help="seconds per search (default 60)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--speed-iterations", type=int, default=20)
+    ap.add_argument("--only", default="speed,recovery,gplearn,noise", help="comma-separated parts to run")
+    ap.add_argument("--exprs", type=int, default=len(PLANTED_HOPPER), help="use the first N planted expressions")
+    ap.add_argument("--noise-p", type=float, default=0.1)
+    args = ap.parse_args()
+    parts = set(args.only.split(","))
+    X = collect_transitions("Hopper-v5", 15_000, seed=args.seed)
+    out: dict = {"machine": {"cpus": os.cpu_count(), "python": platform.python_version()}, "budget": args.budget}
+    if "speed" in parts:
+        out["speed"] = [
+            bench_speed(X, args.speed_iterations, "flat"),
+            bench_speed(X, args.speed_iterations, "hierarchical"),
+        ]
+        for s in out["speed"]:
+            split = "  ".join(f"{k} {1000 * s[k]:.1f} ms" for k in ("sample", "evaluate", "update") if k in s)
+            print(
+                f"speed [{s['mode']}] per iteration: total {1000 * s['total']:.1f} ms  {split}  ({s['samples']} samples)"
+            )
+    suites = {}
+    exprs = PLANTED_HOPPER[: args.exprs]
+    for name in ("recovery", "noise"):
+        if name not in parts:
+            continue
+        rows = []
+        for expr in exprs:
+            clean, planted = planted_dataset(expr, X)
+            train, heldout = clean.split(0.2, args.seed)
+            data = add_noise(train, args.noise_p, 1.0, args.seed) if name == "noise" else train
+            row = {"planted": expr}
+            for mode in ("flat", "hierarchical"):
+                row[mode] = run_ours(data, planted, heldout, mode, args.budget, args.seed)
+            if name == "recovery" and "gplearn" in parts:
+                row["gplearn"] = run_gplearn(data, heldout, args.budget, args.seed)
+            rows.append(row)
+            cells = []
+            for m in ("flat", "hierarchical", "gplearn"):
+                if m in row:
+                    c = row[m]
+                    cells.append(
+                        f"{m}: {'yes' if c['recovered'] else 'no '} {(c['time'] or 0):5.1f}s R={c['heldout_r']:.4f}"
+                    )
+            print(f"{name:8} {expr:70.70}  " + "  ".join(cells), flush=True)
+        summary = {}
+        for m in ("flat", "hierarchical", "gplearn"):
+            got = [r[m] for r in rows if m in r]
+            if got:
+                times = [g["time"] for g in got if g["recovered"]]
+                summary[m] = {
+                    "recovered": sum(g["recovered"] for g in got),
+                    "of": len(got),
+                    "median_time": statistics.median(times) if times else None,
+                }
+                print(
+                    f"{name} {m}: {summary[m]['recovered']}/{len(got)} recovered within {args.budget:.0f} s"
+                    + (f", median time {summary[m]['median_time']:.1f} s" if times else "")
+                )
+        suites[name] = {"rows": rows, "summary": summary}
+    out.update(suites)
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(out, indent=2))
+        print(f"wrote {args.json}")
+
+
+if __name__ == "__main__":
+    main()

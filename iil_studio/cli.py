@@ -1,0 +1,67 @@
+"""The ``iil-studio`` command.
+
+Each subcommand lives in the module of its concept and registers itself here through a
+``(name, help, add_arguments, run)`` entry, so that ``--help`` lists them with one line
+each and heavy imports (torch, mujoco) happen only for the subcommand that needs them.
+Every user error — a malformed expression, a bad file, bad data — is printed as one line
+and exits with code 2, as argparse does for unknown flags; tracebacks are for bugs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from collections.abc import Sequence
+
+from iil_studio import __version__
+
+#: name → (module, one-line help). The module provides ``add_arguments(parser)`` and ``run(args) -> int``.
+SUBCOMMANDS: dict[str, tuple[str, str]] = {
+    "show": ("iil_studio.symbolic.show", "parse a reward expression or file and print it as infix, prefix, LaTeX and a node list"),
+    "discover": ("iil_studio.discovery.command", "find a symbolic reward tree that fits (obs, act, cost) data"),
+    "score": ("iil_studio.discovery.score", "print R, RMSE and disagreement of a reward tree on a dataset"),
+}
+
+
+class UserError(Exception):
+    """An error caused by the user's input; printed without a traceback, exit code 2."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The top-level parser with one subparser per available subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="iil-studio",
+        description="iIL Studio: interpretable imitation learning with symbolic rewards.",
+    )
+    parser.add_argument("--version", action="version", version=f"iil-studio {__version__}")
+    subs = parser.add_subparsers(dest="command", metavar="COMMAND", title="commands")
+    for name, (module_name, help_text) in SUBCOMMANDS.items():
+        sub = subs.add_parser(name, help=help_text, description=help_text)
+        sub.set_defaults(_module=module_name)
+        importlib.import_module(module_name).add_arguments(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the ``iil-studio`` console script; returns the exit code."""
+    from iil_studio.symbolic.errors import RewardError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 2
+    module = importlib.import_module(args._module)
+    try:
+        return int(module.run(args) or 0)
+    except (UserError, RewardError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+        print(f"iil-studio {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"iil-studio {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,104 @@
+"""discover(): finds planted trees, is reproducible, stops, resumes and warm-starts."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from iil_studio.discovery import CostDataset, DiscoveryConfig, discover
+from iil_studio.discovery.search import Discovery, DiscoveryError, decompose
+from iil_studio.symbolic.evaluate import evaluate_naive
+from iil_studio.symbolic.text import parse
+from iil_studio.symbolic.tree import HierarchicalReward, InputSpace, Tree, as_tree
+
+OPS = ("add", "sub", "mul", "sin", "n2", "greater_than", "if_then_else", "abs")
+
+
+def planted(expr: str, n: int = 3000, q: int = 4, seed: int = 0) -> CostDataset:
+    X = np.random.default_rng(seed).normal(size=(n, q))
+    names = InputSpace(("height", "speed", "angle", "torque")[:q])
+    return CostDataset(X, evaluate_naive(parse(expr, names), X), names)
+
+
+def small(mode: str, **kw) -> DiscoveryConfig:
+    base = dict(mode=mode, operators=OPS, batch_size=128, budget_seconds=30, max_length=12, lo_max_length=8,
+                n_lo=2, max_samples=2000)
+    base.update(kw)
+    return DiscoveryConfig(**base)
+
+
+@pytest.mark.parametrize("mode", ["flat", "hierarchical"])
+def test_recovers_a_planted_tree(mode):
+    ds = planted("speed * height")
+    res = discover(ds, small(mode, max_iterations=150))
+    assert res.metrics["holdout"].r > 0.999, res.best
+    assert res.stopped == "found"
+    assert res.history and res.history[-1]["best_r"] == pytest.approx(res.metrics["train"].r, abs=1e-3)
+
+
+def test_seeded_runs_are_reproducible():
+    ds = planted("sin(speed) + height")
+    a = discover(ds, small("flat", max_iterations=5, seed=3))
+    b = discover(ds, small("flat", max_iterations=5, seed=3))
+    assert [h["best_r"] for h in a.history] == [h["best_r"] for h in b.history]
+    assert as_tree(a.best) == as_tree(b.best)
+
+
+def test_callback_stops_and_state_resumes(tmp_path):
+    ds = planted("sin(speed) + n2(angle)")
+    seen = []
+
+    def cb(p):
+        seen.append(p.iteration)
+        return p.iteration < 3
+
+    res = discover(ds, small("hierarchical"), cb)
+    assert res.stopped == "callback" and res.iterations == 3 and seen == [1, 2, 3]
+    res.discovery.save_state(tmp_path / "s.pt")
+    more = discover(ds, small("hierarchical", max_iterations=2), resume=tmp_path / "s.pt")
+    assert more.iterations == 5
+    assert more.history[:3] == res.history
+    assert more.discovery.best_r >= res.discovery.best_r
+
+
+def test_resume_is_equivalent_to_running_on(tmp_path):
+    ds = planted("sin(speed) + n2(angle)")
+    straight = discover(ds, small("flat", max_iterations=6, seed=1))
+    first = discover(ds, small("flat", max_iterations=3, seed=1))
+    first.discovery.save_state(tmp_path / "s.pt")
+    resumed = discover(ds, small("flat", max_iterations=3), resume=tmp_path / "s.pt")
+    assert [h["best_r"] for h in resumed.history] == [h["best_r"] for h in straight.history]
+
+
+def test_bad_state_file(tmp_path):
+    ds = planted("speed")
+    (tmp_path / "bad.pt").write_bytes(b"garbage")
+    with pytest.raises(DiscoveryError, match="not a readable discovery state"):
+        Discovery.load_state(tmp_path / "bad.pt", ds)
+
+
+def test_warm_start_from_a_persons_tree():
+    ds = planted("if_then_else(speed, 0.5, greater_than(height, 1.0))")
+    person = parse("if_then_else(speed, 0.5, greater_than(height, 1.2))", ds.inputs)
+    search = Discovery(ds, small("flat", warm_start_steps=50), warm_start=person)
+    assert as_tree(search.best) == person
+    # The generator was fitted to produce the person's tree: it now has real probability.
+    batch = search.flat.bank.teacher_batch([[person]])
+    assert float(search.flat.bank.log_prob(batch)[0].detach()) > -15
+    res = discover(ds, small("flat", max_iterations=40), warm_start=person)
+    assert res.discovery.best_r >= search.best_r
+
+
+def test_decompose_flat_into_hierarchical():
+    t = Tree.from_prefix("if_then_else add s0 mul 0.5 s1 0.5 greater_than s2 1.0")
+    h = decompose(t, 3, 15)
+    assert isinstance(h, HierarchicalReward)
+    assert h.flatten() == t
+    assert h.lo[0] == Tree.from_prefix("add s0 mul 0.5 s1")
+
+
+def test_bad_config():
+    with pytest.raises(DiscoveryError, match="unknown operator"):
+        DiscoveryConfig(operators=("add", "frobnicate"))
+    with pytest.raises(DiscoveryError, match="mode"):
+        DiscoveryConfig(mode="deep")

@@ -1,0 +1,106 @@
+"""The LSTM generator: every sampled tree obeys the constraints, and log-probabilities
+recomputed under the stored masks match the sampling distribution."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from iil_studio.discovery.generator import GeneratorBank
+from iil_studio.discovery.library import TokenLibrary
+from iil_studio.discovery.policy_gradient import PolicyGradient
+from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.operators import INVERSE_PAIRS, OPERATORS
+from iil_studio.symbolic.tree import Const, Op, Ref, Tree, Var
+
+
+def _const_only_subtree(tree: Tree) -> bool:
+    """An operator whose subtree has constants and no input or reference (or a constant tree)."""
+    if isinstance(tree.tokens[0], Const):
+        return True
+    for i, tok in enumerate(tree.tokens):
+        sub = tree.tokens[i : tree.subtree_end(i)]
+        if isinstance(tok, Op) and all(isinstance(t, (Op, Const)) for t in sub):
+            return True
+    return False
+
+
+@pytest.mark.parametrize("kind", ["flat", "hi", "lo"])
+def test_samples_obey_constraints(kind):
+    torch.manual_seed(0)
+    if kind == "flat":
+        lib, k = TokenLibrary.build(6, max_length=20, min_length=3), 1
+    elif kind == "hi":
+        lib, k = TokenLibrary.build(6, constants=(), n_refs=3, max_length=40), 1
+    else:
+        lib, k = TokenLibrary.build(6, max_length=15, logic=False), 4
+    bank = GeneratorBank(lib, k)
+    batch = bank.sample(300, np.random.default_rng(1))
+    trees = [t for row in batch.trees(lib) for t in row]
+    assert len(trees) == 300 * k
+    for t in trees:
+        assert lib.min_length <= len(t) <= lib.max_length
+        assert not _const_only_subtree(t), t.prefix()
+        for i, tok in enumerate(t.tokens):
+            p = t.parent(i)
+            if p >= 0 and isinstance(tok, Op):
+                assert (t.tokens[p].name, tok.name) not in INVERSE_PAIRS, t.prefix()
+        if kind == "lo":
+            assert not any(isinstance(tok, Op) and OPERATORS[tok.name].is_logic for tok in t.tokens)
+            assert not t.refs()
+        if kind == "hi":
+            assert not any(isinstance(tok, Const) for tok in t.tokens)
+    if kind == "hi":
+        assert any(t.refs() for t in trees)
+    assert len({t.prefix() for t in trees}) > 100
+
+
+def test_log_prob_recomputed_under_stored_masks():
+    lib = TokenLibrary.build(4, max_length=12)
+    bank = GeneratorBank(lib, 2)
+    with torch.no_grad():
+        for p in bank.parameters():
+            p.normal_(0, 0.5)  # a non-uniform generator, so the check means something
+    batch = bank.sample(50, np.random.default_rng(0))
+    logp, entropy = bank.log_prob(batch)
+    assert torch.isfinite(logp).all() and (logp <= 0).all() and (entropy >= 0).all()
+    again = bank.teacher_batch(batch.trees(lib))
+    np.testing.assert_array_equal(again.masks, batch.masks)
+    torch.testing.assert_close(bank.log_prob(again)[0], logp)
+
+
+def test_empirical_frequencies_match_probabilities():
+    # With few possible trees, sampling frequencies must match exp(log_prob).
+    lib = TokenLibrary((Op("neg"), Var(0), Var(1)), max_length=2)
+    bank = GeneratorBank(lib, 1)
+    with torch.no_grad():
+        bank.b_out.copy_(torch.tensor([[[1.0, 0.0, -1.0]]]) * 5)
+    batch = bank.sample(20000, np.random.default_rng(0))
+    trees = [t.prefix() for t in batch.trees(lib)[0]]
+    logp = bank.log_prob(batch)[0].detach()
+    for key in set(trees):
+        i = trees.index(key)
+        assert abs(trees.count(key) / len(trees) - float(logp[0, i].exp())) < 0.02
+
+
+def test_risk_seeking_update_raises_probability_of_the_best():
+    lib = TokenLibrary.build(3, max_length=8)
+    bank = GeneratorBank(lib, 1)
+    pg = PolicyGradient(bank, "risk_seeking", lr=1e-2)
+    target = Tree.from_prefix("sin s1")
+    fixed = bank.teacher_batch([[target]])
+    before = float(bank.log_prob(fixed)[0].detach())
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        batch = bank.sample(64, rng)
+        r = np.array([[1.0 if t == target else 0.1 * ("s1" in t.prefix()) for t in batch.trees(lib)[0]]])
+        pg.step(batch, r)
+    assert float(bank.log_prob(fixed)[0].detach()) > before + 1.0
+
+
+def test_teacher_batch_rejects_foreign_tokens():
+    lib = TokenLibrary.build(2, max_length=8)
+    bank = GeneratorBank(lib, 1)
+    with pytest.raises(RewardError, match="not in this generator's library"):
+        bank.teacher_batch([[Tree((Op("sin"), Ref(1)))]])
