@@ -21,6 +21,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "show": ("iil_studio.symbolic.show", "parse a reward expression or file and print it as infix, prefix, LaTeX and a node list"),
     "discover": ("iil_studio.discovery.command", "find a symbolic reward tree that fits (obs, act, cost) data"),
     "score": ("iil_studio.discovery.score", "print R, RMSE and disagreement of a reward tree on a dataset"),
+    "expert": ("iil_studio.demonstrations.command", "train a PPO teacher on a task and record expert demonstrations"),
 }
 
 

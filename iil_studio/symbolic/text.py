@@ -14,7 +14,7 @@ printer writes exactly the parentheses this needs: ``sub(a, sub(b, c))`` prints
 ``sub(a, Const(-0.5))``, ``a * -2`` is ``mul(a, Const(-2.0))``), and that is how negative
 constants print. Every other unary minus is the operator ``neg``, binding tighter than
 ``*`` and ``/``: ``-x * y`` is ``mul(neg(x), y)`` and ``neg(add(x, y))`` prints
-``-(x + y)``. ``neg`` of a constant prints in call form, ``neg(0.5)``, so that it never
+``-(x + y)``, ``neg(neg(x))`` prints ``--x``. ``neg`` of a constant prints in call form, ``neg(0.5)``, so that it never
 reads back as a negative constant (``-(0.5)`` also reads as ``neg(0.5)``).
 
 The parser also reads every operator in call form (``add(a, b)``, ``mul(0.5, s3)``),
@@ -24,18 +24,28 @@ our own tokenizer and precedence-climbing parser: text is never handed to ``eval
 
 **Sympy views** (:func:`to_sympy`, :func:`to_latex`, :func:`simplified`,
 :func:`equivalent`) show the *unprotected* mathematics of a tree; see :func:`to_sympy`.
-Sympy is imported on first use only, so printing a tree stays cheap.
+They are built node by node, never from text. ``sympy.simplify`` runs in a helper process
+that is killed at a deadline, since it has no time limit of its own. Sympy is imported on
+first use only, so printing a tree stays cheap.
 """
 
 from __future__ import annotations
 
+import atexit
 import difflib
 import functools
 import math
+import os
+import pickle
+import queue
 import re
+import struct
+import subprocess
+import sys
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, NamedTuple, TypeVar
+from typing import TYPE_CHECKING, BinaryIO, NamedTuple, TypeVar
 
 import numpy as np
 
@@ -103,9 +113,7 @@ def _print_node(name: str, args: list[_Printed]) -> _Printed:
         return _Printed(f"{lt} {symbol} {rt}", precedence)
     if name == "neg" and not args[0].literal:
         child = args[0]
-        # "--x" would read back the same; "-(-x)" is easier on the eye.
-        bare = child.precedence >= _UNARY and not child.text.startswith("-")
-        return _Printed("-" + (child.text if bare else f"({child.text})"), _UNARY)
+        return _Printed("-" + (child.text if child.precedence >= _UNARY else f"({child.text})"), _UNARY)
     return _Printed(f"{name}({', '.join(a.text for a in args)})", _ATOM)
 
 
@@ -122,11 +130,11 @@ def to_infix(tree: Tree, inputs: InputSpace | None = None) -> str:
 
 # -- tokenizer ---------------------------------------------------------------------------
 
-_NUMBER_RE = re.compile(r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
-_NUMBER_RUN_RE = re.compile(r"[A-Za-z0-9_.]+")
+_NUMBER_RE = re.compile(r"(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?")
+_NUMBER_RUN_RE = re.compile(r"[A-Za-z0-9_.]+")  # what a malformed number runs on into
 _IDENT_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
-_VAR_NAME_RE = re.compile(r"s(\d+)")
-_REF_NAME_RE = re.compile(r"x(\d+)")
+_VAR_NAME_RE = re.compile(r"s([0-9]+)")
+_REF_NAME_RE = re.compile(r"x([0-9]+)")
 _NAMED_CONSTANTS = {"pi": math.pi, "e": math.e}
 _NON_FINITE_NAMES = {"inf", "infinity", "nan"}
 _MAX_NESTING = 100
@@ -203,7 +211,7 @@ def _tokenize(text: str) -> list[_Tok]:
         if ch.isspace():
             i += 1
         elif m := _NUMBER_RE.match(text, i):
-            if m.end() < n and (text[m.end()].isalnum() or text[m.end()] in "_."):
+            if _NUMBER_RUN_RE.match(text, m.end()):
                 raise _bad_number(text, i, m.end())
             toks.append(_Tok("num", m.group(), i, float(m.group())))
             i = m.end()
@@ -472,11 +480,12 @@ def parse(text: str, inputs: InputSpace | None = None, *, max_ref: int = 0) -> T
     Accepts ``+ - * /``, unary minus, parentheses, ``a > b``, ``a < b``, ``a == b``, every
     operator in call form (``greater_than(torso_height, 1.2)``), numbers (``2``, ``0.5``,
     ``.5``, ``1e-3``), ``pi`` and ``e``, input names of ``inputs``, ``s_j`` and references
-    ``x_k``. Whitespace is ignored. The function is pure: nothing is changed.
+    ``x_k``. Whitespace is ignored, nesting (parentheses, calls, signs) may go 100 levels
+    deep. The function is pure: nothing is changed.
 
     :param text: the expression.
     :param inputs: the input names; with it ``s_j`` must satisfy ``j < inputs.size``,
-        without it any ``s_j`` is accepted and no other name is.
+        without it any ``s_j`` is accepted and no other input name is.
     :param max_ref: largest LO reference ``x_k`` allowed (the K of a HI tree; 0: none).
     :return: the tree.
     :raises RewardError: for malformed text, with ``position`` (0-based character offset)
@@ -494,14 +503,10 @@ def parse(text: str, inputs: InputSpace | None = None, *, max_ref: int = 0) -> T
 
 # -- sympy views ---------------------------------------------------------------------------
 
-#: :func:`simplified` and :func:`equivalent` run ``sympy.simplify`` only on trees of at most
-#: this many tokens; larger trees get the cheap pipeline (see :func:`simplified`).
-SIMPLIFY_MAX_TOKENS = 20
-# Polynomial degree (each function call counted as one variable) above which nothing is
-# expanded or simplified.
-_MAX_EXPANSION_DEGREE = 32
+#: Seconds that :func:`simplified` and :func:`equivalent` allow ``sympy.simplify`` by default.
+SIMPLIFY_TIMEOUT_S = 2.0
+_MAX_EXPANDED_TERMS = 2000
 _MAX_RATIONAL_BITS = 4096
-_MAX_SIMPLIFY_BITS = 64
 _SCREEN_POINTS = 256
 _SCREEN_TOLERANCE = 1e-6
 
@@ -539,14 +544,6 @@ def _protected(x: sympy.Expr) -> bool:
     return bool(x.is_Number and x.is_finite and abs(x) <= PROTECT_EPS)
 
 
-def _relation(kind: type, a: sympy.Expr, b: sympy.Expr) -> sympy.Basic:
-    try:
-        return kind(a, b)
-    except TypeError:
-        # sympy refuses to evaluate a comparison with a non-real value such as zoo.
-        return kind(a, b, evaluate=False)
-
-
 @functools.cache
 def _sympy_rules() -> dict[str, Callable[..., sympy.Expr]]:
     import sympy
@@ -556,7 +553,7 @@ def _sympy_rules() -> dict[str, Callable[..., sympy.Expr]]:
 
     def truth(x: sympy.Expr) -> sympy.Basic:
         # A logic operator's result is true exactly when its condition holds.
-        return x.args[0] if isinstance(x, iverson) else _relation(sympy.StrictGreaterThan, x, zero)
+        return x.args[0] if isinstance(x, iverson) else sympy.Gt(x, zero)
 
     def branchwise(f: Callable[[sympy.Expr], sympy.Expr], x: sympy.Expr) -> sympy.Expr:
         # A protected operator applied directly to a logic value is applied to each branch,
@@ -590,10 +587,10 @@ def _sympy_rules() -> dict[str, Callable[..., sympy.Expr]]:
         "div_by_10": lambda a: a / 10,
         "mult_by_10": lambda a: 10 * a,
         "binom": lambda a: a * (a - 1) / 2,
-        "is_negative": lambda a: iverson(_relation(sympy.StrictLessThan, a, zero)),
+        "is_negative": lambda a: iverson(sympy.Lt(a, zero)),
         "is_positive": lambda a: iverson(truth(a)),
-        "greater_than": lambda a, b: iverson(_relation(sympy.StrictGreaterThan, a, b)),
-        "smaller_than": lambda a, b: iverson(_relation(sympy.StrictLessThan, a, b)),
+        "greater_than": lambda a, b: iverson(sympy.Gt(a, b)),
+        "smaller_than": lambda a, b: iverson(sympy.Lt(a, b)),
         "equal_to": lambda a, b: iverson(sympy.Eq(a, b)),
         "or": lambda a, b: iverson(sympy.Or(truth(a), truth(b))),
         "and": lambda a, b: iverson(sympy.And(truth(a), truth(b))),
@@ -606,7 +603,7 @@ def _bounded(x: sympy.Expr) -> sympy.Expr:
 
     # Exact numbers double in size with every n2 or binom: n2 applied 35 times to 0.1 is
     # a rational with 2**35 digits. A number grown past the bound continues as a float.
-    if x.is_Rational and _bits(x) > _MAX_RATIONAL_BITS:
+    if x.is_Rational and max(x.p.bit_length(), x.q.bit_length()) > _MAX_RATIONAL_BITS:
         return sympy.Float(x, 30)
     return x
 
@@ -652,17 +649,18 @@ def to_sympy(tree: Tree, inputs: InputSpace | None = None, *, exact: bool = True
     :return: the expression; sympy's automatic canonicalisation has been applied, so
         ``add(s0, s0)`` is already ``2*s0``.
     """
+    import sympy
+
     rules = _sympy_rules()
 
     def node(name: str, args: list[sympy.Expr]) -> sympy.Expr:
-        import sympy
-
         args = [_bounded(a) for a in args]
         try:
             return rules[name](*args)
         except (TypeError, ValueError):
-            # Min/Max and comparisons raise where sympy cannot order two numbers that
-            # are too close to tell apart (exp(1e-300) and 1); leave them unevaluated.
+            # Min/Max raise where sympy cannot order two numbers too close to tell apart
+            # (exp(1e-300) - 1 and 0), comparisons where a value is not real (zoo):
+            # such a node stays unevaluated.
             with sympy.evaluate(False):
                 return rules[name](*args)
 
@@ -721,63 +719,214 @@ def _from_piecewise(expr: sympy.Basic) -> sympy.Basic:
     return expr.replace(is_bracket, lambda e: iverson(e.args[0].cond))
 
 
-def _degree(expr: sympy.Basic) -> int:
-    # Polynomial degree with every non-polynomial subexpression counted as one variable
-    # (and measured inside separately): what expansion would have to multiply out.
+def _expansion_is_small(expr: sympy.Basic) -> bool:
+    # Whether `expand` stays small: the number of terms of every subexpression once
+    # multiplied out, each function call counted as one term. n2 chains reach a**(2**35)
+    # in 40 tokens, and (a + ... + j)**32 has 3e8 terms.
     import sympy
 
-    if isinstance(expr, sympy.Add):
-        return max(_degree(a) for a in expr.args)
-    if isinstance(expr, sympy.Mul):
-        return sum(_degree(a) for a in expr.args)
-    if isinstance(expr, sympy.Pow) and expr.exp.is_Integer:
-        return abs(int(expr.exp)) * _degree(expr.base)
-    inner = max((_degree(a) for a in expr.args if isinstance(a, sympy.Basic)), default=0)
-    return max(1, inner)
+    limit = _MAX_EXPANDED_TERMS
+    memo: dict[sympy.Basic, int] = {}
+
+    def terms(e: sympy.Basic) -> int:
+        if e in memo:
+            return memo[e]
+        if isinstance(e, sympy.Add):
+            n = sum(terms(a) for a in e.args)
+        elif isinstance(e, sympy.Mul):
+            n = math.prod(terms(a) for a in e.args)
+        elif isinstance(e, sympy.Pow) and e.exp.is_Integer:
+            k, t = abs(int(e.exp)), terms(e.base)
+            n = 1 if t == 1 else limit + 1 if k > 64 else math.comb(min(t, limit + 1) + k - 1, k)
+        else:
+            n = 1
+        memo[e] = n = min(n, limit + 1)
+        return n
+
+    return all(terms(e) <= limit for e in sympy.preorder_traversal(expr))
 
 
-def _bits(r: sympy.Rational) -> int:
-    return max(r.p.bit_length(), r.q.bit_length())
-
-
-def _simplify(expr: sympy.Basic, full: bool) -> sympy.Basic:
+def _cheap_simplify(expr: sympy.Basic) -> sympy.Basic:
     import sympy
 
-    if _degree(expr) > _MAX_EXPANSION_DEGREE:
-        return expr
     try:
-        # Factoring, which simplify tries, takes minutes on coefficients like 10**300.
-        if full and all(_bits(r) <= _MAX_SIMPLIFY_BITS for r in expr.atoms(sympy.Rational)):
-            return _from_piecewise(sympy.simplify(_to_piecewise(expr)))
         # Logic stays in Iverson brackets here: expand treats them as atoms, whereas
         # folding them into Piecewise multiplies out every combination of conditions.
         expanded = sympy.expand(expr)
     except Exception:
-        # sympy's rewriting raises assorted errors on valid input (comparisons with zoo,
-        # "not comparable", recursion); the unsimplified form is still right.
+        # sympy raises assorted errors on valid input (comparisons with zoo, "not
+        # comparable", recursion); the unexpanded form is still right.
         return expr
     return expanded if sympy.count_ops(expanded) < sympy.count_ops(expr) else expr
 
 
-def simplified(tree: Tree, inputs: InputSpace | None = None, *, max_tokens: int = SIMPLIFY_MAX_TOKENS) -> sympy.Expr:
+def _full_simplify_job(prefixes: tuple[str, ...], names: tuple[str, ...] | None) -> sympy.Basic:
+    # Runs in the helper process: sympy.simplify of the first tree (minus the second, if
+    # given), in Piecewise form, which unlike the Iverson class can be pickled.
+    import sympy
+
+    inputs = InputSpace(names) if names is not None else None
+    exprs = [to_sympy(Tree.from_prefix(p), inputs) for p in prefixes]
+    expr = exprs[0] - exprs[1] if len(exprs) == 2 else exprs[0]
+    return sympy.simplify(_to_piecewise(expr))
+
+
+_WORKER_JOBS: dict[str, Callable[..., object]] = {"simplify": _full_simplify_job}
+_WORKER_CODE = "from iil_studio.symbolic.text import _serve_worker; _serve_worker()"
+_WORKER_START_TIMEOUT_S = 60.0
+
+
+def _write_frame(stream: BinaryIO, payload: bytes) -> None:
+    stream.write(struct.pack(">Q", len(payload)) + payload)
+    stream.flush()
+
+
+def _read_frame(stream: BinaryIO) -> bytes | None:
+    header = stream.read(8)
+    if len(header) < 8:
+        return None
+    size = struct.unpack(">Q", header)[0]
+    payload = stream.read(size)
+    return payload if len(payload) == size else None  # cut short: the process was killed
+
+
+def _serve_worker() -> None:
+    """The helper process's loop: read a pickled job from stdin, write its pickled result."""
+    import sympy  # noqa: F401 - imported before the ready signal, so start-up is not charged to a job
+
+    out = os.fdopen(os.dup(1), "wb")
+    os.dup2(2, 1)  # a stray print must not corrupt the protocol
+    _write_frame(out, pickle.dumps((True, "ready")))
+    while (frame := _read_frame(sys.stdin.buffer)) is not None:
+        job, args = pickle.loads(frame)
+        try:
+            reply = pickle.dumps((True, _WORKER_JOBS[job](*args)))
+        except Exception as exc:
+            reply = pickle.dumps((False, repr(exc)))
+        _write_frame(out, reply)
+
+
+class _Worker:
+    """A helper process for ``sympy.simplify``, which has no time limit of its own: a job
+    past its deadline is abandoned by killing the process (a new one takes the next job)."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._replies: queue.Queue[tuple[bool, object] | None] = queue.Queue()
+        self._ready = False
+        self._unavailable = False
+
+    @staticmethod
+    def _read(stream: BinaryIO, replies: queue.Queue[tuple[bool, object] | None]) -> None:
+        with stream:  # closed here, not in stop(): closing a stream under a blocked read races
+            while (frame := _read_frame(stream)) is not None:
+                replies.put(pickle.loads(frame))
+        replies.put(None)
+
+    def _spawn(self) -> None:
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in sys.path if p)}
+        try:
+            self._proc = subprocess.Popen(
+                [sys.executable, "-c", _WORKER_CODE],
+                stdin=subprocess.PIPE,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.DEVNULL,
+                env=env,
+            )
+        except OSError:
+            self._unavailable = True
+            return
+        self._ready = False
+        self._replies = queue.Queue()
+        threading.Thread(target=self._read, args=(self._proc.stdout, self._replies), daemon=True).start()
+
+    def _wait_ready(self) -> bool:
+        try:
+            self._ready = self._replies.get(timeout=_WORKER_START_TIMEOUT_S) == (True, "ready")
+        except queue.Empty:
+            pass
+        if not self._ready:
+            # A helper that cannot start here will not start on the next try either.
+            self._unavailable = True
+            self.stop()
+        return self._ready
+
+    def stop(self) -> None:
+        """End the helper process, if one runs."""
+        if self._proc is not None:
+            self._proc.kill()
+            self._proc.wait()
+            self._proc.stdin.close()
+            self._proc = None
+
+    def run(self, job: str, args: tuple[object, ...], timeout: float) -> object | None:
+        """The job's result, or ``None`` when it failed, ran past ``timeout`` seconds, or no
+        helper process can be started here."""
+        with self._lock:
+            if self._proc is not None and self._proc.poll() is not None:
+                self.stop()
+            if self._proc is None and not self._unavailable:
+                self._spawn()
+            if self._unavailable or not (self._ready or self._wait_ready()):
+                return None
+            try:
+                _write_frame(self._proc.stdin, pickle.dumps((job, args)))
+                reply = self._replies.get(timeout=timeout)
+            except (OSError, queue.Empty):
+                reply = None
+            if reply is None:
+                # Past its deadline, or dead: a fresh helper starts now, so that it is ready
+                # for the next job.
+                self.stop()
+                self._spawn()
+                return None
+            ok, value = reply
+            return value if ok else None
+
+
+_WORKER = _Worker()
+atexit.register(_WORKER.stop)
+
+
+def _simplify(tree: Tree, inputs: InputSpace | None, timeout: float, minus: Tree | None = None) -> sympy.Basic:
+    import sympy
+
+    expr = to_sympy(tree, inputs) - (to_sympy(minus, inputs) if minus is not None else 0)
+    if not _expansion_is_small(expr):
+        return expr
+    cheap = _cheap_simplify(expr)
+    if timeout <= 0 or cheap.is_Number:
+        return cheap
+    prefixes = (tree.prefix(),) if minus is None else (tree.prefix(), minus.prefix())
+    full = _WORKER.run("simplify", (prefixes, inputs.names if inputs is not None else None), timeout)
+    if not isinstance(full, sympy.Basic):
+        return cheap
+    full = _from_piecewise(full)
+    return full if sympy.count_ops(full) <= sympy.count_ops(cheap) else cheap
+
+
+def simplified(tree: Tree, inputs: InputSpace | None = None, *, timeout: float = SIMPLIFY_TIMEOUT_S) -> sympy.Expr:
     """A simplified sympy expression equal to the mathematics of ``tree`` (see :func:`to_sympy`).
 
-    ``sympy.simplify`` has no time limit, so it runs only on trees of at most
-    ``max_tokens`` tokens; larger trees get a cheap pipeline (sympy's automatic
-    canonicalisation, then ``expand`` where that shortens the expression). Neither runs when
-    the expression's polynomial degree exceeds 32 (``n2`` chains reach ``a**(2**35)``, whose
-    expansion never finishes), and where sympy fails on an expression the unsimplified form
-    is returned. Constants are exact rationals (``mul(0.5, s0)`` gives ``s0/2``).
+    First a cheap pipeline in this process: sympy's automatic canonicalisation, then
+    ``expand`` where that shortens the expression. Then ``sympy.simplify``, which has no
+    time limit of its own (seconds to minutes on some 12-token trees), in a helper process
+    that is killed after ``timeout`` seconds; the shorter result wins. Nothing is expanded
+    or simplified when multiplying out would produce more than 2000 terms (``n2`` chains
+    reach ``a**(2**35)`` in 40 tokens). Constants are exact rationals (``mul(0.5, s0)``
+    gives ``s0/2``).
 
     :param tree: the tree.
     :param inputs: names for the input symbols.
-    :param max_tokens: the size bound for the full ``sympy.simplify``.
+    :param timeout: seconds allowed for ``sympy.simplify`` (the helper's start-up is not
+        counted); ``0``: the cheap pipeline only.
     :return: the expression, logic shown as Iverson brackets where the result allows.
     """
-    return _simplify(to_sympy(tree, inputs), full=len(tree) <= max_tokens)
+    return _simplify(tree, inputs, timeout)
 
 
-def simplified_infix(tree: Tree, inputs: InputSpace | None = None, *, max_tokens: int = SIMPLIFY_MAX_TOKENS) -> str:
+def simplified_infix(tree: Tree, inputs: InputSpace | None = None, *, timeout: float = SIMPLIFY_TIMEOUT_S) -> str:
     """:func:`simplified` as sympy's text, e.g. ``"2*s0"`` for ``add(s0, s0)``.
 
     This is sympy's notation (``**``, ``Abs``, ``Piecewise``, ``[s0 > 1]`` for a logic
@@ -786,10 +935,10 @@ def simplified_infix(tree: Tree, inputs: InputSpace | None = None, *, max_tokens
 
     :param tree: the tree.
     :param inputs: names for the input symbols.
-    :param max_tokens: the size bound for the full ``sympy.simplify``.
+    :param timeout: seconds allowed for ``sympy.simplify``; ``0``: the cheap pipeline only.
     :return: the text.
     """
-    return str(simplified(tree, inputs, max_tokens=max_tokens))
+    return str(simplified(tree, inputs, timeout=timeout))
 
 
 def _sample_values(tree: Tree, columns: dict[Token, np.ndarray]) -> np.ndarray:
@@ -811,29 +960,25 @@ def _differ_at_samples(a: Tree, b: Tree) -> bool:
     return int(differ.sum()) >= 2
 
 
-def equivalent(a: Tree, b: Tree, *, max_tokens: int = SIMPLIFY_MAX_TOKENS) -> bool | None:
+def equivalent(a: Tree, b: Tree, *, timeout: float = SIMPLIFY_TIMEOUT_S) -> bool | None:
     """Whether two trees compute the same reward, decided by sampling and sympy.
 
     ``False`` when the trees differ, under the operators' exact (protected) semantics, at
     two or more of 256 fixed random points with inputs and references in ``[-3, 3]``.
     Otherwise ``True`` when sympy proves their mathematics (see :func:`to_sympy`) equal:
-    the canonical forms cancel (``mul(s0, 2.0)`` and ``add(s0, s0)``), or
-    :func:`simplified` of the difference is 0 (full ``sympy.simplify`` when both trees have
-    at most ``max_tokens`` tokens). The proof is of the unprotected forms, so
+    the canonical forms cancel (``mul(s0, 2.0)`` and ``add(s0, s0)``), or the difference
+    simplifies to 0 as in :func:`simplified`. The proof is of the unprotected forms, so
     ``mul(s0, inv(s0))`` counts as equivalent to ``1.0`` although the two differ where
     ``|s0| <= 0.001``, a region the sampling rarely meets.
 
     :param a: one tree.
     :param b: the other; inputs ``s_j`` and references ``x_k`` are compared by index.
-    :param max_tokens: the size bound for the full ``sympy.simplify``.
+    :param timeout: seconds allowed for ``sympy.simplify``; ``0``: the cheap pipeline only.
     :return: ``True`` (proven equal), ``False`` (shown different) or ``None`` (equal at
-        every sample, but sympy found no proof).
+        every sample, but no proof found in time).
     """
     if a == b:
         return True
     if _differ_at_samples(a, b):
         return False
-    difference = to_sympy(a) - to_sympy(b)
-    if difference == 0 or _simplify(difference, full=max(len(a), len(b)) <= max_tokens) == 0:
-        return True
-    return None
+    return True if _simplify(a, None, timeout, minus=b) == 0 else None

@@ -1,0 +1,78 @@
+"""``iil-studio expert``: train a PPO teacher on a task and record its demonstrations.
+
+Writes ``DIR/<env>.npz`` (the demonstrations, see :mod:`iil_studio.demonstrations`),
+``DIR/<env>-teacher.zip`` (the SB3 model) and ``DIR/<env>-teacher-vecnormalize.pkl`` (its
+observation statistics), where ``<env>`` is the task's dense base environment, and prints
+the metadata. ``--teacher ZIP`` records from a saved teacher instead of training one, e.g.
+to record more transitions for the paper's amount-of-data study (section 4.4.5).
+
+Shipped demonstrations (``iil_studio/data/demonstrations/<env>.npz``, found by
+:func:`iil_studio.demonstrations.bundled_demonstrations`) are made by recording into a
+scratch folder and copying only the ``.npz`` there, e.g.
+``iil-studio expert --env Hopper-v5 --out /tmp/hopper`` then
+``cp /tmp/hopper/Hopper-v5.npz iil_studio/data/demonstrations/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from iil_studio.cli import UserError
+
+
+def _positive(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``iil-studio expert``."""
+    p.add_argument("--env", required=True, metavar="ENV", help="task id, e.g. Hopper-v5 or iil_studio/HopperSparse-v0 "
+                   "(a sparse variant trains and records in its dense base env)")
+    p.add_argument("--steps", type=_positive, default=None, metavar="N", help="teacher training steps (default: the task's)")
+    p.add_argument("--transitions", type=_positive, default=10_000, metavar="M", help="expert transitions M to record (default 10000)")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training and recording (default 0)")
+    p.add_argument("--out", type=Path, default=Path("demonstrations"), metavar="DIR", help="output folder (default ./demonstrations)")
+    p.add_argument("--eval-episodes", type=_positive, default=10, metavar="E",
+                   help="episodes of the teacher's return evaluation (default 10)")
+    p.add_argument("--teacher", type=Path, default=None, metavar="ZIP", help="record from this saved teacher .zip instead of training")
+    p.add_argument("--threads", type=_positive, default=1, metavar="T",
+                   help="PyTorch threads (default 1: small MLPs train fastest on one thread)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train (or load) the teacher, record, save and print the metadata."""
+    import torch
+
+    from iil_studio.demonstrations import save_demonstrations
+    from iil_studio.demonstrations.teacher import load_teacher, record_demonstrations, train_teacher
+    from iil_studio.tasks import get_task
+
+    spec = get_task(args.env)
+    if args.teacher is not None and args.steps is not None:
+        raise UserError("--steps trains a new teacher; leave it out with --teacher")
+    if args.out.exists() and not args.out.is_dir():
+        raise UserError(f"--out {args.out} is a file, expected a folder")
+    torch.set_num_threads(args.threads)
+    if args.teacher is not None:
+        teacher = load_teacher(args.teacher, spec.base_env)
+    else:
+        teacher = train_teacher(spec.env_id, args.steps, seed=args.seed, progress_bar=not args.quiet)
+    demos = record_demonstrations(teacher, args.transitions, seed=args.seed, eval_episodes=args.eval_episodes,
+                                  task=spec.env_id)
+    args.out.mkdir(parents=True, exist_ok=True)
+    written = [save_demonstrations(demos, args.out / f"{spec.base_env}.npz")]
+    if args.teacher is None:
+        written += teacher.save(args.out)
+    print(json.dumps(demos.metadata, indent=2))
+    for path in written:
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,324 @@
+"""PPO teachers and the recording of their demonstrations.
+
+The paper's expert "is a teacher policy (PPO) that has been trained to achieve a
+near-optimal solution". A teacher always trains on the dense base environment of a task
+(a sparse variant only changes the reward, and a teacher should be an expert on the task
+itself). Hyper-parameters (:data:`TEACHER_CONFIGS`) are rl-baselines3-zoo's tuned PPO
+settings for the MuJoCo v3 tasks (``hyperparams/ppo.yml``; Ant uses the zoo's untuned
+defaults), with observation and reward normalisation by SB3's ``VecNormalize``. The
+InvertedPendulum teacher uses a fast setting of our own (rollouts of 512 steps, 10 epochs,
+learning rate 10^-3) that balances the pole for all 1000 steps within about 10^4 steps.
+
+Demonstrations are recorded with the deterministic policy (the mean action), on raw
+observations: the teacher normalises its own input with the statistics it was trained with.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from collections.abc import Iterator
+from contextlib import closing
+from dataclasses import asdict, dataclass
+from datetime import UTC, datetime
+from itertools import islice
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import gymnasium as gym
+import numpy as np
+
+from iil_studio import __version__
+from iil_studio.demonstrations import DemonstrationError, Demonstrations
+from iil_studio.tasks import get_task
+
+if TYPE_CHECKING:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecNormalize
+
+
+@dataclass(frozen=True)
+class TeacherConfig:
+    """PPO hyper-parameters of a teacher; defaults are Stable-Baselines3's PPO defaults.
+
+    :param n_steps: environment steps per rollout.
+    :param batch_size: minibatch size of the PPO update.
+    :param n_epochs: passes over each rollout.
+    :param learning_rate: Adam learning rate (constant).
+    :param gamma: discount factor (also used by the reward normaliser).
+    :param gae_lambda: GAE λ.
+    :param clip_range: PPO clipping ε.
+    :param ent_coef: entropy bonus weight.
+    :param vf_coef: value-loss weight.
+    :param max_grad_norm: gradient-norm clip.
+    :param net_arch: hidden sizes of the actor and of the critic (separate networks).
+    :param activation: ``"tanh"`` or ``"relu"``.
+    :param log_std_init: initial log standard deviation of the Gaussian policy.
+    :param ortho_init: orthogonal weight initialisation.
+    :param normalize: wrap the training env in ``VecNormalize`` (observations and rewards).
+    """
+
+    n_steps: int = 2048
+    batch_size: int = 64
+    n_epochs: int = 10
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.0
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    net_arch: tuple[int, ...] = (64, 64)
+    activation: Literal["tanh", "relu"] = "tanh"
+    log_std_init: float = 0.0
+    ortho_init: bool = True
+    normalize: bool = True
+
+    def ppo_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments of ``stable_baselines3.PPO`` for this configuration."""
+        from torch import nn
+
+        activation = {"tanh": nn.Tanh, "relu": nn.ReLU}[self.activation]
+        arch = list(self.net_arch)
+        return {
+            "n_steps": self.n_steps, "batch_size": self.batch_size, "n_epochs": self.n_epochs,
+            "learning_rate": self.learning_rate, "gamma": self.gamma, "gae_lambda": self.gae_lambda,
+            "clip_range": self.clip_range, "ent_coef": self.ent_coef, "vf_coef": self.vf_coef,
+            "max_grad_norm": self.max_grad_norm,
+            "policy_kwargs": {"net_arch": {"pi": arch, "vf": list(arch)}, "activation_fn": activation,
+                              "log_std_init": self.log_std_init, "ortho_init": self.ortho_init},
+        }
+
+
+_ZOO_RELU = {"net_arch": (256, 256), "activation": "relu", "log_std_init": -2.0, "ortho_init": False}
+
+#: Teacher hyper-parameters per base environment.
+TEACHER_CONFIGS: dict[str, TeacherConfig] = {
+    "Hopper-v5": TeacherConfig(
+        n_steps=512, batch_size=32, n_epochs=5, learning_rate=9.80828e-05, gamma=0.999, gae_lambda=0.99,
+        clip_range=0.2, ent_coef=0.00229519, vf_coef=0.835671, max_grad_norm=0.7, **_ZOO_RELU),
+    "HalfCheetah-v5": TeacherConfig(
+        n_steps=512, batch_size=64, n_epochs=20, learning_rate=2.0633e-05, gamma=0.98, gae_lambda=0.92,
+        clip_range=0.1, ent_coef=0.000401762, vf_coef=0.58096, max_grad_norm=0.8, **_ZOO_RELU),
+    "Walker2d-v5": TeacherConfig(
+        n_steps=512, batch_size=32, n_epochs=20, learning_rate=5.05041e-05, gamma=0.99, gae_lambda=0.95,
+        clip_range=0.1, ent_coef=0.000585045, vf_coef=0.871923, max_grad_norm=1.0),
+    "Ant-v5": TeacherConfig(),
+    "InvertedPendulum-v5": TeacherConfig(n_steps=512, batch_size=64, n_epochs=10, learning_rate=1e-3, gae_lambda=0.9),
+}
+
+
+def teacher_config(env_id: str) -> TeacherConfig:
+    """The teacher hyper-parameters of ``env_id`` (a sparse variant uses its base env's)."""
+    return TEACHER_CONFIGS[get_task(env_id).base_env]
+
+
+@dataclass
+class Teacher:
+    """A trained PPO policy and the observation statistics it normalises its input with.
+
+    :param model: the Stable-Baselines3 PPO model.
+    :param env_id: the dense Gymnasium environment it was trained on.
+    :param normalizer: the ``VecNormalize`` of training (frozen), or ``None``.
+    :param config: the hyper-parameters it was trained with, when known.
+    """
+
+    model: PPO
+    env_id: str
+    normalizer: VecNormalize | None = None
+    config: TeacherConfig | None = None
+
+    @property
+    def steps_trained(self) -> int:
+        """Environment steps the policy has been trained for."""
+        return int(self.model.num_timesteps)
+
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """The deterministic action (the policy mean, clipped to the action bounds) for a raw observation."""
+        if self.normalizer is not None:
+            obs = self.normalizer.normalize_obs(obs)
+        action, _ = self.model.predict(obs, deterministic=True)
+        return np.asarray(action, dtype=np.float32)
+
+    def save(self, folder: str | Path) -> list[Path]:
+        """Write ``<env>-teacher.zip`` (SB3) and, if it normalises, ``<env>-teacher-vecnormalize.pkl``."""
+        folder = Path(folder)
+        zip_path = folder / f"{self.env_id}-teacher.zip"
+        self.model.save(zip_path)
+        written = [zip_path]
+        if self.normalizer is not None:
+            written.append(_normalizer_path(zip_path))
+            self.normalizer.save(written[-1])
+        return written
+
+
+def _normalizer_path(zip_path: Path) -> Path:
+    return zip_path.with_name(f"{zip_path.stem}-vecnormalize.pkl")
+
+
+def train_teacher(env_id: str, steps: int | None = None, seed: int = 0, config: TeacherConfig | None = None,
+                  progress_bar: bool = True) -> Teacher:
+    """Train a PPO teacher on the dense base environment of ``env_id``.
+
+    :param env_id: a task id; a sparse variant trains on its base environment.
+    :param steps: environment steps (default: the task's ``teacher_steps``).
+    :param seed: seeds the environment, PyTorch and the policy.
+    :param config: hyper-parameters (default :func:`teacher_config`).
+    :param progress_bar: show SB3's progress bar.
+    """
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    spec = get_task(env_id)
+    steps = spec.teacher_steps if steps is None else steps
+    if steps < 1:
+        raise ValueError(f"steps must be positive, got {steps}")
+    config = config or TEACHER_CONFIGS[spec.base_env]
+    venv = make_vec_env(spec.base_env, n_envs=1, seed=seed)
+    normalizer = VecNormalize(venv, gamma=config.gamma) if config.normalize else None
+    model = PPO("MlpPolicy", normalizer or venv, seed=seed, device="cpu", verbose=0, **config.ppo_kwargs())
+    model.learn(total_timesteps=steps, progress_bar=progress_bar)
+    if normalizer is not None:
+        normalizer.training = False
+        normalizer.norm_reward = False
+    return Teacher(model, spec.base_env, normalizer, config)
+
+
+def load_teacher(path: str | Path, env_id: str) -> Teacher:
+    """Load a teacher written by :meth:`Teacher.save` (its ``-vecnormalize.pkl`` is read when
+    present beside the zip). SB3 files hold pickled objects: load only teachers you trust.
+
+    :param path: the ``.zip`` of the PPO model.
+    :param env_id: the task it acts in; its spaces must match the model's.
+    """
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    path = Path(path)
+    base = get_task(env_id).base_env
+    if not path.is_file():
+        raise DemonstrationError(f"{path}: no such teacher file")
+    try:
+        model = PPO.load(path, device="cpu")
+    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, EOFError, OSError) as exc:
+        raise DemonstrationError(f"{path}: not a Stable-Baselines3 PPO file ({exc})") from None
+    env = gym.make(base)
+    try:
+        for what, mine, theirs in (("observation", env.observation_space, model.observation_space),
+                                   ("action", env.action_space, model.action_space)):
+            if mine.shape != theirs.shape:
+                raise DemonstrationError(f"{path}: the teacher's {what} space has shape {theirs.shape}, "
+                                         f"{base}'s has {mine.shape}")
+    finally:
+        env.close()
+    normalizer = None
+    if _normalizer_path(path).is_file():
+        normalizer = VecNormalize.load(str(_normalizer_path(path)), DummyVecEnv([lambda: gym.make(base)]))
+        normalizer.training = False
+        normalizer.norm_reward = False
+    return Teacher(model, base, normalizer)
+
+
+@dataclass
+class _Step:
+    obs: np.ndarray
+    act: np.ndarray
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+
+
+def _steps(teacher: Teacher, seed: int) -> Iterator[_Step]:
+    """Endless transitions of the deterministic teacher, resetting after each episode."""
+    env = gym.make(teacher.env_id)
+    try:
+        obs, _ = env.reset(seed=seed)
+        while True:
+            act = teacher.act(obs)
+            nxt, reward, terminated, truncated, _ = env.step(act)
+            yield _Step(obs, act, float(reward), nxt, bool(terminated), bool(truncated))
+            obs = env.reset()[0] if terminated or truncated else nxt
+    finally:
+        env.close()
+
+
+def evaluate_teacher(teacher: Teacher, episodes: int = 10, seed: int = 1) -> list[float]:
+    """Returns of ``episodes`` full episodes of the deterministic teacher in its dense env."""
+    if episodes < 1:
+        raise ValueError(f"episodes must be positive, got {episodes}")
+    returns: list[float] = []
+    total = 0.0
+    with closing(_steps(teacher, seed)) as steps:
+        while len(returns) < episodes:
+            step = next(steps)
+            total += step.reward
+            if step.terminated or step.truncated:
+                returns.append(total)
+                total = 0.0
+    return returns
+
+
+def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int = 0, eval_episodes: int = 10,
+                          task: str | None = None) -> Demonstrations:
+    """Record ``transitions`` steps of the deterministic teacher and evaluate it.
+
+    Recording starts from ``env.reset(seed=seed)``; the evaluation episodes run from
+    ``seed + 1``. The metadata holds ``env_id``, ``task``, ``obs_names``, ``act_names``,
+    ``n_transitions``, ``episodes`` (started in the recording), ``complete_episodes``,
+    ``teacher_mean_return`` and ``teacher_std_return`` over ``teacher_eval_episodes``,
+    ``teacher_algorithm``, ``teacher_hyperparameters`` (when known), ``steps_trained``,
+    ``seed``, ``date`` (UTC) and ``versions``.
+
+    :param teacher: the policy to record.
+    :param transitions: number of transitions M.
+    :param seed: seed of the first reset.
+    :param eval_episodes: episodes of the return evaluation.
+    :param task: the task id asked for, kept in the metadata (default: the teacher's env).
+    """
+    if transitions < 1:
+        raise ValueError(f"transitions must be positive, got {transitions}")
+    spec = get_task(teacher.env_id)
+    with closing(_steps(teacher, seed)) as stream:
+        steps = list(islice(stream, transitions))
+    done = np.array([st.terminated or st.truncated for st in steps])
+    returns = evaluate_teacher(teacher, eval_episodes, seed + 1)
+    complete = int(done.sum())
+    meta: dict[str, Any] = {
+        "env_id": spec.base_env,
+        "task": task or spec.base_env,
+        "obs_names": list(spec.obs_names),
+        "act_names": list(spec.act_names),
+        "n_transitions": transitions,
+        "episodes": complete + (0 if done[-1] else 1),
+        "complete_episodes": complete,
+        "teacher_mean_return": float(np.mean(returns)),
+        "teacher_std_return": float(np.std(returns)),
+        "teacher_eval_episodes": eval_episodes,
+        "teacher_algorithm": "PPO (stable-baselines3), deterministic actions",
+        "teacher_hyperparameters": asdict(teacher.config) if teacher.config else None,
+        "steps_trained": teacher.steps_trained,
+        "seed": seed,
+        "date": datetime.now(UTC).isoformat(timespec="seconds"),
+        "versions": _versions(),
+    }
+    # The JSON round trip turns tuples into lists, so a loaded file compares equal.
+    return Demonstrations(
+        obs=np.array([st.obs for st in steps]), act=np.array([st.act for st in steps]),
+        next_obs=np.array([st.next_obs for st in steps]), done=done,
+        terminated=np.array([st.terminated for st in steps]), rewards=np.array([st.reward for st in steps]),
+        metadata=json.loads(json.dumps(meta)), source=f"teacher on {spec.base_env}",
+    )
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"iil_studio": __version__}
+    for pkg in ("gymnasium", "mujoco", "stable-baselines3", "torch"):
+        try:
+            out[pkg] = version(pkg)
+        except PackageNotFoundError:
+            out[pkg] = "unknown"
+    return out

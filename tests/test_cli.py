@@ -1,0 +1,92 @@
+"""The iil-studio command: help, exit codes, discover / score / show on real files."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from iil_studio.cli import SUBCOMMANDS, main
+from iil_studio.symbolic.files import load_reward
+
+
+def cli(*args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "iil_studio.cli", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+@pytest.fixture
+def data_csv(tmp_path):
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(800, 3))
+    y = X[:, 0] * X[:, 1]
+    path = tmp_path / "d.csv"
+    rows = ["height,speed,angle,cost"] + [",".join(f"{v:.17g}" for v in (*x, c)) for x, c in zip(X, y)]
+    path.write_text("\n".join(rows) + "\n")
+    return path
+
+
+def test_help_lists_every_subcommand():
+    out = cli("--help")
+    assert out.returncode == 0
+    for name in SUBCOMMANDS:
+        assert name in out.stdout
+
+
+def test_unknown_flag_and_missing_command_exit_2():
+    assert cli("--frobnicate").returncode == 2
+    assert cli("discover", "--frobnicate").returncode == 2
+    assert main([]) == 2
+
+
+def test_discover_then_score(tmp_path, data_csv):
+    out_tree, metrics = tmp_path / "t.json", tmp_path / "m.json"
+    res = cli("discover", str(data_csv), "--budget-seconds", "60", "--seed", "0", "--flat", "--ops", "add,sub,mul,sin",
+              "--out", str(out_tree), "--json", str(metrics), "--quiet")
+    assert res.returncode == 0, res.stderr
+    assert "held-out" in res.stdout and "RMSE" in res.stdout
+    saved = load_reward(out_tree)
+    assert saved.inputs.names == ("height", "speed", "angle")
+    m = json.loads(metrics.read_text())
+    assert m["metrics"]["holdout"]["r"] > 0.999 and m["history"]
+    res = cli("score", str(out_tree), str(data_csv), "--json", str(tmp_path / "s.json"))
+    assert res.returncode == 0, res.stderr
+    assert json.loads((tmp_path / "s.json").read_text())["r"] > 0.999
+
+
+def test_score_expression(data_csv):
+    res = cli("score", "--expr", "height * speed", str(data_csv))
+    assert res.returncode == 0, res.stderr
+    assert "R 1.000000" in res.stdout and "on 0.00%" in res.stdout
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["score", "--expr", "height * (speed", "DATA"], "position"),
+        (["score", "--expr", "frobnicate(height)", "DATA"], "unknown"),
+        (["score", "--expr", "height", "missing.csv"], "no such file"),
+        (["score", "DATA"], "expected `score TREE.json DATA`"),
+        (["score", "DATA", "DATA"], "reward file"),
+        (["discover", "missing.npz", "--quiet"], "no such file"),
+        (["discover", "--quiet"], "DATA file or --demo"),
+        (["discover", "DATA", "--ops", "add,frob", "--quiet"], "unknown operator"),
+        (["show", "--expr", "max(s0)"], "max takes 2 arguments"),
+    ],
+)
+def test_user_errors_are_one_line_and_exit_2(args, message, data_csv):
+    args = [str(data_csv) if a == "DATA" else a for a in args]
+    res = cli(*args)
+    assert res.returncode == 2, (res.stdout, res.stderr)
+    assert message in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_show_prints_every_form():
+    res = cli("show", "--expr", "greater_than(height, 1.2) * 0.5 + sin(speed)", "--inputs", "height,speed")
+    assert res.returncode == 0, res.stderr
+    for part in ("infix:", "prefix:", "latex:", "simplified:", "root.0.0", "explanation"):
+        assert part in res.stdout

@@ -1,0 +1,168 @@
+"""Demonstrations: a real (tiny) expert run writes a file that reloads; bad files are refused."""
+
+from __future__ import annotations
+
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from iil_studio.cli import main
+from iil_studio.demonstrations import (
+    DemonstrationError,
+    Demonstrations,
+    bundled_demonstrations,
+    load_demonstrations,
+    save_demonstrations,
+)
+from iil_studio.symbolic.errors import RewardError
+
+
+@pytest.fixture(scope="module")
+def expert_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("expert")
+    code = main(["expert", "--env", "InvertedPendulum-v5", "--steps", "1024", "--transitions", "300",
+                 "--eval-episodes", "2", "--seed", "3", "--out", str(out), "--quiet"])
+    assert code == 0
+    return out
+
+
+def test_expert_writes_demonstrations_and_teacher(expert_run, capsys):
+    demos = load_demonstrations(expert_run / "InvertedPendulum-v5.npz")
+    assert (expert_run / "InvertedPendulum-v5-teacher.zip").is_file()
+    assert (expert_run / "InvertedPendulum-v5-teacher-vecnormalize.pkl").is_file()
+    assert demos.n == 300 and demos.obs.shape == (300, 4) and demos.act.shape == (300, 1)
+    assert demos.obs.dtype == np.float32 and demos.done.dtype == bool
+    meta = demos.metadata
+    assert meta["env_id"] == "InvertedPendulum-v5" and meta["seed"] == 3 and meta["steps_trained"] >= 1024
+    assert meta["teacher_eval_episodes"] == 2 and meta["teacher_mean_return"] > 0 and meta["teacher_std_return"] >= 0
+    assert meta["date"] and meta["teacher_hyperparameters"]["n_steps"] == 512
+    assert demos.inputs.names == ("cart_position", "pole_angle", "cart_velocity", "pole_angular_velocity", "cart_force")
+    # next_obs is the successor, and the next row starts from it unless the episode ended
+    cont = ~demos.done[:-1]
+    np.testing.assert_array_equal(demos.next_obs[:-1][cont], demos.obs[1:][cont])
+    assert demos.done.sum() == meta["complete_episodes"] >= 1
+    assert np.abs(demos.act).max() <= 3.0
+
+
+def test_expert_records_again_from_a_saved_teacher(expert_run, tmp_path, capsys):
+    code = main(["expert", "--env", "InvertedPendulum-v5", "--teacher", str(expert_run / "InvertedPendulum-v5-teacher.zip"),
+                 "--transitions", "50", "--eval-episodes", "1", "--out", str(tmp_path), "--quiet"])
+    assert code == 0
+    printed = capsys.readouterr().out
+    meta = json.loads(printed[: printed.rindex("}") + 1])
+    again = load_demonstrations(tmp_path / "InvertedPendulum-v5.npz")
+    assert again.n == 50 and meta["n_transitions"] == 50 and meta["steps_trained"] >= 1024
+    assert not (tmp_path / "InvertedPendulum-v5-teacher.zip").exists()
+
+
+def test_expert_user_errors_exit_2(tmp_path, capsys):
+    assert main(["expert", "--env", "Nope-v0", "--out", str(tmp_path)]) == 2
+    assert "known tasks" in capsys.readouterr().err
+    assert main(["expert", "--env", "InvertedPendulum-v5", "--teacher", str(tmp_path / "none.zip"),
+                 "--out", str(tmp_path)]) == 2
+    assert "no such teacher" in capsys.readouterr().err
+    (tmp_path / "bad.zip").write_bytes(b"not a zip")
+    assert main(["expert", "--env", "InvertedPendulum-v5", "--teacher", str(tmp_path / "bad.zip"),
+                 "--out", str(tmp_path)]) == 2
+    assert "not a Stable-Baselines3" in capsys.readouterr().err
+
+
+def _demos(n=20, **over):
+    rng = np.random.default_rng(0)
+    arrays = {"obs": rng.normal(size=(n, 4)), "act": rng.normal(size=(n, 1)), "next_obs": rng.normal(size=(n, 4)),
+              "done": np.zeros(n, bool), "terminated": np.zeros(n, bool), "rewards": np.ones(n),
+              "metadata": {"env_id": "InvertedPendulum-v5"}}
+    arrays.update(over)
+    return Demonstrations(**arrays)
+
+
+def test_round_trip_keeps_arrays_and_metadata(tmp_path):
+    demos = _demos(metadata={"env_id": "InvertedPendulum-v5", "note": "hand-made"})
+    back = load_demonstrations(save_demonstrations(demos, tmp_path / "d.npz"))
+    for name in ("obs", "act", "next_obs", "done", "terminated", "rewards"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(demos, name))
+    assert back.metadata["note"] == "hand-made" and back.metadata["format"] == "iil_studio.demonstrations"
+
+
+@pytest.mark.parametrize("content, match", [
+    (b"\x00garbage\xff" * 50, "not a readable .npz"),
+    (b"", "not a readable .npz"),
+])
+def test_corrupt_files_are_refused(tmp_path, content, match):
+    (tmp_path / "d.npz").write_bytes(content)
+    with pytest.raises(DemonstrationError, match=match):
+        load_demonstrations(tmp_path / "d.npz")
+
+
+def test_truncated_file_is_refused(tmp_path):
+    path = save_demonstrations(_demos(), tmp_path / "d.npz")
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    with pytest.raises(DemonstrationError, match="not a readable"):
+        load_demonstrations(path)
+
+
+def test_foreign_npz_is_refused(tmp_path):
+    np.savez(tmp_path / "cost.npz", obs=np.zeros((3, 4)), act=np.zeros((3, 1)), cost=np.zeros(3))
+    with pytest.raises(DemonstrationError, match="not an iIL Studio demonstrations file"):
+        load_demonstrations(tmp_path / "cost.npz")
+    np.savez(tmp_path / "other.npz", metadata=np.array(json.dumps({"format": "something else"})))
+    with pytest.raises(DemonstrationError, match="metadata format"):
+        load_demonstrations(tmp_path / "other.npz")
+    np.savez(tmp_path / "json.npz", metadata=np.array("{not json"))
+    with pytest.raises(DemonstrationError, match="not valid JSON"):
+        load_demonstrations(tmp_path / "json.npz")
+
+
+def test_missing_array_is_named(tmp_path):
+    path = save_demonstrations(_demos(), tmp_path / "d.npz")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "next_obs"}
+    np.savez(path, **arrays)
+    with pytest.raises(DemonstrationError, match="missing array.*next_obs"):
+        load_demonstrations(path)
+
+
+@pytest.mark.parametrize("over, match", [
+    ({"obs": np.zeros((20, 5)), "next_obs": np.zeros((20, 5))}, "has 4 observation entries, the data has 5"),
+    ({"act": np.zeros((19, 1))}, "act has shape"),
+    ({"next_obs": np.zeros((20, 3))}, "next_obs has shape"),
+    ({"obs": np.zeros(20)}, "must be 2-D"),
+    ({"rewards": np.ones((20, 2))}, "rewards has shape"),
+    ({"obs": np.full((20, 4), np.nan)}, "obs holds 80 NaN"),
+    ({"done": np.full(20, 2)}, "only 0/1"),
+    ({"terminated": np.ones(20, bool)}, "terminated but not done"),
+    ({"metadata": {}}, "env_id"),
+    ({"metadata": {"env_id": "InvertedPendulum-v5", "obs_names": ["a"]}}, "must list 4 names"),
+    ({"obs": np.zeros((0, 4)), "act": np.zeros((0, 1)), "next_obs": np.zeros((0, 4)),
+      "done": np.zeros(0, bool), "terminated": np.zeros(0, bool), "rewards": np.zeros(0)}, "no transitions"),
+])
+def test_wrong_shapes_and_values_are_refused(tmp_path, over, match):
+    with pytest.raises(DemonstrationError, match=match):
+        _demos(**over)
+
+
+def test_bundled_inverted_pendulum_is_an_expert():
+    path = bundled_demonstrations("InvertedPendulum-v5")
+    demos = load_demonstrations(path)
+    assert path.stat().st_size < 400_000
+    assert demos.n == 10_000 and demos.metadata["teacher_mean_return"] >= 950
+    # an expert keeps the pole up: every recorded episode reaches the time limit
+    assert not demos.terminated.any() and demos.rewards.sum() == demos.n
+
+
+def test_no_bundled_demonstrations_is_a_clear_error():
+    with pytest.raises(DemonstrationError, match="no demonstrations ship for Hopper-v5.*iil-studio expert --env Hopper-v5"):
+        bundled_demonstrations("iil_studio/HopperSparse-v0")
+    with pytest.raises(RewardError, match="unknown task"):
+        bundled_demonstrations("Pong-v5")
+
+
+def test_directory_and_missing_paths(tmp_path):
+    with pytest.raises(DemonstrationError, match="is a folder"):
+        load_demonstrations(tmp_path)
+    with pytest.raises(DemonstrationError, match="no such file"):
+        load_demonstrations(tmp_path / "none.npz")
+    assert zipfile.is_zipfile(bundled_demonstrations("InvertedPendulum-v5"))
