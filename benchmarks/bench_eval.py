@@ -8,7 +8,8 @@ What is measured (all timings are the best of ``--repeats`` runs after a warm-up
     (ii) a batch of 256 trees shaped like a converging generator's: 32 parents, 160
          children (a parent with one random subtree replaced by a new random subtree) and
          64 exact repeats of parents and children; timed with an empty cache ("cold"), and
-         with the previous generation (the parents) in the cache ("warm").
+         with the previous generation (the parents) in the cache ("warm"), and
+    (iii) 256 distinct random trees of 30 to 40 tokens (the long end of (i)).
     Each beside the naive recursive float64 numpy evaluator in the same run, with the
     ratio and the agreement of the values (share within tolerance, worst cases).
 (b) single-sample evaluations/s of the per-step path (calls of a StepEvaluator from Python,
@@ -17,8 +18,8 @@ Also the Python-side DAG compile time of a batch, and numba's compile time on a 
 (a subprocess with an empty NUMBA_CACHE_DIR) against loading the cache.
 
 Trees come from ``iil_studio.symbolic.tree.random_tree`` over all 29 operators and the
-paper's constants, with ``min_length`` drawn uniformly from 1..40 per tree (trees of more
-than 40 tokens, which random_tree can return, are rejected). The data are states of
+paper's constants, with ``min_length`` drawn uniformly from 1..40 per tree (and at most
+40 tokens). The data are states of
 gymnasium's Hopper-v5 under uniformly random actions (11 observations + 3 actions = 14
 inputs, episodes reset on termination), or standard normal columns with ``--data normal``.
 
@@ -80,19 +81,20 @@ def load_data(kind: str, n: int, seed: int) -> tuple[np.ndarray, str]:
     return np.random.default_rng(seed).standard_normal((n, 14)), "standard normal, 14 independent columns"
 
 
-def _random(rng: np.random.Generator, q: int, max_length: int) -> Tree:
+def _random(rng: np.random.Generator, q: int, max_length: int, shortest: int = 1) -> Tree:
     while True:
-        t = random_tree(rng, q, max_length, min_length=int(rng.integers(1, max_length + 1)))
+        t = random_tree(rng, q, max_length, min_length=int(rng.integers(min(shortest, max_length), max_length + 1)))
         if len(t) <= max_length:
             return t
 
 
-def distinct_trees(rng: np.random.Generator, q: int, n: int) -> list[Tree]:
-    """``n`` random trees with distinct prefixes, at most 40 tokens each."""
+def distinct_trees(rng: np.random.Generator, q: int, n: int, shortest: int = 1) -> list[Tree]:
+    """``n`` random trees with distinct prefixes, at most 40 tokens each, ``min_length``
+    drawn uniformly from ``shortest..40``."""
     seen: set[str] = set()
     out: list[Tree] = []
     while len(out) < n:
-        t = _random(rng, q, MAX_LEN)
+        t = _random(rng, q, MAX_LEN, shortest)
         if t.prefix() not in seen:
             seen.add(t.prefix())
             out.append(t)
@@ -191,15 +193,19 @@ def bench_batch(name: str, trees: list[Tree], X: np.ndarray, repeats: int, warm_
             ev.clear_cache()
             return ev.evaluate(trees)
 
-        fast_s = best_of(cold, repeats)
-        res = cold()
+        cold()  # warm-up
+        runs = [cold() for _ in range(repeats)]
+        res = min(runs, key=lambda r: r.total_seconds)  # the best run, and its breakdown
+        fast_s = res.total_seconds
         row[tag] = {
             "seconds": fast_s,
             "node_evals_per_s": node_evals / fast_s,
             "speedup_vs_naive": naive_s / fast_s,
             "unique_nodes_computed": res.unique_nodes,
-            "compile_ms": 1e3 * min(cold().compile_seconds for _ in range(repeats)),
+            "dag_compile_ms": 1e3 * res.compile_seconds,
             "kernel_ms": 1e3 * res.kernel_seconds,
+            "other_python_ms": 1e3 * (res.total_seconds - res.kernel_seconds - res.compile_seconds),
+            "dag_compile_ms_best": 1e3 * min(r.compile_seconds for r in runs),
             "agreement": agreement(
                 res.values, naive, trees, X, *((1e-3, 1e-3) if dtype == np.float32 else (1e-9, 1e-12))
             ),
@@ -306,27 +312,34 @@ def print_report(r: dict) -> None:
     print(f"data: {r['data']} ({r['samples']} samples x {r['inputs']} inputs)")
     print(f"trees: {r['trees']}")
     print("\n(a) node-evaluations/s (best of runs; cold = cache cleared before each run)")
-    head = f"{'batch':<22}{'engine':<22}{'seconds':>10}{'node-evals/s':>14}{'x naive':>9}{'DAG ms':>8}{'computed':>10}"
+    head = (
+        f"{'batch':<22}{'engine':<22}{'seconds':>10}{'node-evals/s':>14}{'x naive':>9}"
+        f"{'DAG ms':>8}{'kernel ms':>10}{'other ms':>9}{'computed':>10}"
+    )
     print(head)
     print("-" * len(head))
     for row in r["batches"]:
         print(
             f"{row['batch']:<22}{'naive float64 numpy':<22}{row['naive_s']:>10.4f}"
-            f"{_fmt(row['naive_node_evals_per_s']):>14}{'1':>9}{'':>8}{row['tokens']:>10}"
+            f"{_fmt(row['naive_node_evals_per_s']):>14}{'1':>9}{'':>27}{row['tokens']:>10}"
         )
         for tag in ("float32", "float64"):
             f = row[tag]
             print(
                 f"{'':<22}{tag + ' kernel, cold':<22}{f['seconds']:>10.4f}{_fmt(f['node_evals_per_s']):>14}"
-                f"{f['speedup_vs_naive']:>9.1f}{f['compile_ms']:>8.2f}{f['unique_nodes_computed']:>10}"
+                f"{f['speedup_vs_naive']:>9.1f}{f['dag_compile_ms']:>8.2f}{f['kernel_ms']:>10.2f}"
+                f"{f['other_python_ms']:>9.2f}{f['unique_nodes_computed']:>10}"
             )
             if "warm_seconds" in f:
                 print(
                     f"{'':<22}{tag + ' kernel, warm':<22}{f['warm_seconds']:>10.4f}"
                     f"{_fmt(f['warm_node_evals_per_s']):>14}{row['naive_s'] / f['warm_seconds']:>9.1f}"
-                    f"{'':>8}{'hits ' + str(f['warm_cache_hits']):>10}"
+                    f"{'':>27}{'hits ' + str(f['warm_cache_hits']):>10}"
                 )
-    print("  ('computed' = tokens for naive, operator nodes computed after hash-consing/folding for the kernels)")
+    print(
+        "  DAG = encode + hash-cons + register allocation; other = prefix keys, cache look-ups and copies;\n"
+        "  computed = tokens for naive, operator nodes computed after hash-consing and folding for the kernels"
+    )
     print("\nagreement with the naive float64 evaluator (share of (tree, sample) values within atol + rtol|naive|)")
     for row in r["batches"]:
         for tag in ("float32", "float64"):
@@ -370,7 +383,9 @@ def main(argv: list[str] | None = None) -> dict:
     rng = np.random.default_rng(args.seed)
     distinct = distinct_trees(rng, X.shape[1], 256)
     parents, generation = generator_batch(rng, X.shape[1])
+    long = distinct_trees(rng, X.shape[1], 256, shortest=30)
     lengths = np.array([len(t) for t in distinct])
+    long_lengths = np.array([len(t) for t in long])
     report: dict = {
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs",
         "load_average": [round(v, 2) for v in os.getloadavg()],
@@ -379,11 +394,13 @@ def main(argv: list[str] | None = None) -> dict:
         "inputs": X.shape[1],
         "trees": (
             f"random_tree over 29 operators, min_length ~ U{{1..40}}, <= 40 tokens; distinct batch lengths "
-            f"mean {lengths.mean():.1f}, median {np.median(lengths):.0f}, min {lengths.min()}, max {lengths.max()}"
+            f"mean {lengths.mean():.1f}, median {np.median(lengths):.0f}, min {lengths.min()}, max {lengths.max()}; "
+            f"(iii) min_length ~ U{{30..40}}: mean {long_lengths.mean():.1f}, min {long_lengths.min()}"
         ),
         "batches": [
             bench_batch("(i) 256 distinct", distinct, X, args.repeats, None),
             bench_batch("(ii) generator-like", generation, X, args.repeats, parents),
+            bench_batch("(iii) 256 long", long, X, args.repeats, None),
         ],
         "step": bench_step(distinct, X, args.step_calls),
     }

@@ -191,7 +191,6 @@ def test_node_values_match_naive_on_random_trees(trees: list[Tree], X: np.ndarra
 def test_hierarchical_flattening_equals_joint_evaluation(X: np.ndarray) -> None:
     rng = np.random.default_rng(7)
     for _ in range(20):
-        # random_tree may return max_length + 1 tokens; stay one below the HI/LO limits.
         lo = tuple(random_tree(rng, Q, 14, operators=ARITHMETIC, min_length=3) for _ in range(3))
         hi = random_tree(rng, Q, 39, n_refs=3, min_length=10)
         h = HierarchicalReward(hi, lo)
@@ -256,6 +255,8 @@ def test_step_evaluator_equals_batch(trees: list[Tree], X: np.ndarray) -> None:
         assert _close(got, ev.evaluate([t]).values[0], 1e-9, 1e-12).all()
         nodes = step.node_values(sub[0])
         assert nodes.shape == (len(t),) and nodes[0] == got[0]
+        np.testing.assert_array_equal(step.last_values, nodes)
+        assert not step.last_values.flags.writeable
         assert _close(nodes, ev.node_values(t)[:, 0], 1e-9, 1e-12).all()
 
 

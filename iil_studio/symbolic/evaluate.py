@@ -10,31 +10,43 @@ Three evaluators, one meaning:
   or in two, is computed once; subtrees made of constants only are folded), the DAG is run
   by one compiled kernel over chunks of samples on all cores, and whole-tree results are
   kept in a bounded cache across calls, keyed by :meth:`Tree.prefix`. It computes in
-  float32 by default (``dtype=np.float64`` is offered) with its own vectorisable
-  ``exp``/``log``/``sin``/``cos``/``tan``/``tanh`` (within 3 float32 ulp of the float64
-  functions, see the tests).
+  float32 by default, with its own vectorisable ``exp``/``log``/``sin``/``cos``/``tan``/
+  ``tanh`` (within 4 float32 ulp of the float64 functions on float32 arguments, see the
+  tests); ``dtype=np.float64`` computes in float64 with libm.
 * :class:`StepEvaluator` is one tree compiled for one sample at a time (an environment
   step), in float64.
+
+Samples are an array ``X`` of shape (N, q): one row per sample, one column per input
+``s_j`` (the concatenation of observation and action).
 
 **Non-finite values.** Every input that is NaN or ±inf, and every node value that becomes
 NaN or ±inf, is replaced by :data:`~iil_studio.symbolic.operators.SANITISE_VALUE` (0.0)
 before anything else sees it, so no evaluator ever returns a non-finite value. The compiled
 evaluators count the replacements: a tree's count is the number of (node, sample) values
 that were replaced, leaves included, each occurrence of a shared subtree counted. In
-float32, a value beyond the float32 range (about 3.4e38), including an input, overflows and
-is replaced and counted too, where float64 would have kept it.
+float32, a value beyond the float32 range (about 3.4e38), including an input or a typed
+constant, overflows and is replaced and counted too, where float64 would have kept it.
 
-**Float32 tolerance.** Float32 carries about 7 significant digits, and a tree can amplify
-that rounding without bound (``tan(mult_by_10(...))``, or a comparison or a protected
-threshold such as ``|b| <= 0.001`` that flips). The benchmark (``benchmarks/bench_eval.py``)
-reports the share of (tree, sample) values within ``|fast - naive| <= 1e-3 + 1e-3 |naive|``
-of the float64 reference and the worst cases; the tests require the float32 batch to agree
-on at least 99% of values of random trees, and the float64 batch on all but a few values
-in a million at ``rtol=1e-9``.
+**Tolerance.** The float64 evaluators agree with :func:`evaluate_naive` to about 1e-12
+relative: libm and numpy may differ in the last bit of ``sin``, ``exp``, ..., which a
+tree can amplify, or which can flip a comparison between two nearly equal values (the
+tests allow a few values in a million outside ``rtol=1e-9``; the benchmark found one
+chaotic tree of 768 with values outside, 1e-6 of all values).
+Float32 carries about 7 significant digits, and a tree can amplify that rounding without
+bound: ``tan`` of a few thousand, a chain of ``mult_by_10``, a comparison or a protected
+threshold (``|b| <= 0.001``) that flips, and a node beyond float32's range that float64
+keeps (``n2(exp(100))``). On random trees of up to 40 tokens over Hopper-v5 states, the
+benchmark (``benchmarks/bench_eval.py``) measured 99.98% of (tree, sample) values within
+``|fast - naive| <= 1e-3 + 1e-3 |naive|`` and 99.4% within ``1e-6 + 1e-5 |naive|`` (on
+trees of 30 to 40 tokens 99.6% and 98.9%), the rest concentrated in 3 to 4% of the trees;
+the tests require 98% on another data set.
 
 **Compilation.** The kernels are compiled by numba with ``cache=True``: the first use on a
-machine compiles them (see the benchmark's report, tens of seconds), later processes load
-them from ``__pycache__`` in about a second.
+machine compiles them (about 20 s for the float32 batch kernel, 6 s for float64, under a
+second for the step kernel on this project's 2-core machine), later processes load them
+from ``__pycache__`` in about half a second.
+
+The evaluators are not thread-safe: use one per thread.
 """
 
 from __future__ import annotations
@@ -114,12 +126,12 @@ _STEP_CONST = _STEP_VAR + 1
 # silently promote float32 arithmetic, and an array of constants would be reloaded in every
 # iteration (the compiler cannot rule out that a store to the output changed it), which
 # stops the loops from vectorising.
-P_ZERO, P_ONE, P_TWO, P_TEN, P_EPS, P_ATOL, P_RTOL, P_BIG, P_EXPMAX = range(9)
+P_ZERO, P_ONE, P_TWO, P_TEN, P_EPS, P_ATOL, P_RTOL, P_BIG = range(8)
 
 
 def _params(dtype: np.dtype) -> tuple:
     info = np.finfo(dtype)
-    vals = [SANITISE_VALUE, 1.0, 2.0, 10.0, PROTECT_EPS, EQUAL_ATOL, EQUAL_RTOL, float(info.max), EXP_MAX]
+    vals = [SANITISE_VALUE, 1.0, 2.0, 10.0, PROTECT_EPS, EQUAL_ATOL, EQUAL_RTOL, float(info.max)]
     out = [dtype.type(v) for v in vals]
     # 0.001 is not a float32; its nearest float32 lies above it, so "|b| > eps" would
     # protect b = float32(0.001), which is more than 0.001. The largest float32 below the
@@ -191,8 +203,10 @@ def _reduce_pio2(x):
     xd = np.float64(x)
     j = np.floor(xd * 0.63661977236758134308 + 0.5)
     r = np.float32((xd - j * 1.57079632673412561417e00) - j * 6.07710050650619224932e-11)
-    # The quadrant stays a float: converting a huge j to an integer is undefined.
-    q = j - 4.0 * np.floor(j * 0.25)
+    # The quadrant is a float32 (half the vector work of a float64; exact for |x| < 2.6e7)
+    # and not an integer: converting a huge j to an integer is undefined.
+    jf = np.float32(j)
+    q = jf - _F(4.0) * np.floor(jf * _F(0.25))
     return r, q
 
 
@@ -208,16 +222,16 @@ def _sincos_poly32(r):
 def _sin32(x):
     r, q = _reduce_pio2(x)
     s, c = _sincos_poly32(r)
-    v = c if (q == 1.0) | (q == 3.0) else s
-    return -v if q >= 2.0 else v
+    v = c if (q == _F(1.0)) | (q == _F(3.0)) else s
+    return -v if q >= _F(2.0) else v
 
 
 @njit(inline="always", error_model="numpy")
 def _cos32(x):
     r, q = _reduce_pio2(x)
     s, c = _sincos_poly32(r)
-    v = s if (q == 1.0) | (q == 3.0) else c
-    return -v if (q == 1.0) | (q == 2.0) else v
+    v = s if (q == _F(1.0)) | (q == _F(3.0)) else c
+    return -v if (q == _F(1.0)) | (q == _F(2.0)) else v
 
 
 @njit(inline="always", error_model="numpy")
@@ -225,7 +239,7 @@ def _tan32(x):
     r, q = _reduce_pio2(x)
     s, c = _sincos_poly32(r)
     # -c/s is infinite only for r == 0 in an odd quadrant; the sanitiser catches it.
-    return -c / s if (q == 1.0) | (q == 3.0) else s / c
+    return -c / s if (q == _F(1.0)) | (q == _F(3.0)) else s / c
 
 
 @njit(inline="always", error_model="numpy")
@@ -240,49 +254,6 @@ def _tanh32(x):
     big = _F(1.0) - _F(2.0) / (_exp32(min(ax + ax, _F(EXP_MAX))) + _F(1.0))
     big = big if x >= _F(0.0) else -big
     return small if ax < _F(0.625) else big
-
-
-# Elementary functions by working dtype. In Python they are numpy's; compiled, float32
-# takes the vectorisable versions above and float64 takes libm (agreeing with the numpy
-# reference to libm's last bit).
-def _t_exp(x):
-    return np.exp(np.minimum(x, EXP_MAX))
-
-
-def _t_log(x):
-    return np.log(x)
-
-
-def _t_sin(x):
-    return np.sin(x)
-
-
-def _t_cos(x):
-    return np.cos(x)
-
-
-def _t_tan(x):
-    return np.tan(x)
-
-
-def _t_tanh(x):
-    return np.tanh(x)
-
-
-def _by_dtype(stub, f32, f64):
-    @overload(stub)
-    def _impl(x):
-        return f32 if x == types.float32 else f64
-
-    return _impl
-
-
-_by_dtype(_t_exp, lambda x: _exp32(x), lambda x: np.exp(min(x, EXP_MAX)))
-_by_dtype(_t_log, lambda x: _log32(x), lambda x: np.log(x))
-_by_dtype(_t_sin, lambda x: _sin32(x), lambda x: np.sin(x))
-_by_dtype(_t_cos, lambda x: _cos32(x), lambda x: np.cos(x))
-_by_dtype(_t_tan, lambda x: _tan32(x), lambda x: np.tan(x))
-_by_dtype(_t_tanh, lambda x: _tanh32(x), lambda x: np.tanh(x))
 
 
 # -- the operators, once, for both kernels -----------------------------------------------------
@@ -314,31 +285,29 @@ def _v_div(a, b, c, P):
     return a / b if abs(b) > P[P_EPS] else P[P_ONE]
 
 
-@_jit
-def _v_cos(a, b, c, P):
-    return _t_cos(a)
+def _by_dtype(name: str, f32, f64):
+    """An operator function whose compiled form depends on the working dtype: ``f32``
+    (the vectorisable functions above) for float32, ``f64`` (libm) for float64. Called
+    from Python it is the reference."""
+
+    def op(a, b, c, P):
+        return OPERATORS[name].reference(*(a, b, c)[: OPERATORS[name].arity])
+
+    overload(op)(lambda a, b, c, P: f32 if a == types.float32 else f64)
+    return op
 
 
-@_jit
-def _v_sin(a, b, c, P):
-    return _t_sin(a)
-
-
-@_jit
-def _v_tan(a, b, c, P):
-    return _t_tan(a)
-
-
-@_jit
-def _v_exp(a, b, c, P):
-    return _t_exp(a)
-
-
-@_jit
-def _v_log(a, b, c, P):
-    # The argument is clamped, not only the result selected: libm's log(0) is -inf.
-    eps = P[P_EPS]
-    return _t_log(max(abs(a), eps)) if abs(a) > eps else P[P_ZERO]
+_v_cos = _by_dtype("cos", lambda a, b, c, P: _cos32(a), lambda a, b, c, P: np.cos(a))
+_v_sin = _by_dtype("sin", lambda a, b, c, P: _sin32(a), lambda a, b, c, P: np.sin(a))
+_v_tan = _by_dtype("tan", lambda a, b, c, P: _tan32(a), lambda a, b, c, P: np.tan(a))
+_v_exp = _by_dtype("exp", lambda a, b, c, P: _exp32(a), lambda a, b, c, P: np.exp(min(a, EXP_MAX)))
+_v_tanh = _by_dtype("tanh", lambda a, b, c, P: _tanh32(a), lambda a, b, c, P: np.tanh(a))
+# The argument is clamped, not only the result selected: libm's log(0) is -inf.
+_v_log = _by_dtype(
+    "log",
+    lambda a, b, c, P: _log32(max(abs(a), P[P_EPS])) if abs(a) > P[P_EPS] else P[P_ZERO],
+    lambda a, b, c, P: np.log(max(abs(a), P[P_EPS])) if abs(a) > P[P_EPS] else P[P_ZERO],
+)
 
 
 @_jit
@@ -359,11 +328,6 @@ def _v_neg(a, b, c, P):
 @_jit
 def _v_abs(a, b, c, P):
     return abs(a)
-
-
-@_jit
-def _v_tanh(a, b, c, P):
-    return _t_tanh(a)
 
 
 @_jit
@@ -890,24 +854,25 @@ def _lower(node_op, node_args, n_inputs, n_consts):
     c_index = np.empty(n_consts, np.int64)
     n_in = 0
     n_c = 0
+    # First pass, over all arguments in order: last uses, and registers of inputs and
+    # constants in order of first use.
     last = np.arange(m)
-    for k in range(m):
-        for j in range(3):
-            e = node_args[k, j]
-            if e < 0:
-                continue
-            kind = e & 3
-            idx = e >> 2
-            if kind == _KIND_NODE:
-                last[idx] = k
-            elif kind == _KIND_INPUT and in_reg[idx] < 0:
-                in_reg[idx] = n_in
-                in_cols[n_in] = idx
-                n_in += 1
-            elif kind == _KIND_CONST and c_reg[idx] < 0:
-                c_reg[idx] = n_c
-                c_index[n_c] = idx
-                n_c += 1
+    flat = node_args.ravel()
+    for p in range(flat.shape[0]):
+        kind = flat[p] & 3
+        idx = flat[p] >> 2
+        if flat[p] < 0:
+            continue
+        if kind == _KIND_NODE:
+            last[idx] = p // 3
+        elif kind == _KIND_INPUT and in_reg[idx] < 0:
+            in_reg[idx] = n_in
+            in_cols[n_in] = idx
+            n_in += 1
+        elif kind == _KIND_CONST and c_reg[idx] < 0:
+            c_reg[idx] = n_c
+            c_index[n_c] = idx
+            n_c += 1
     base = n_in + n_c
     slot = np.empty(m, np.int64)
     free = np.empty(m, np.int64)
@@ -992,9 +957,10 @@ class BatchResult:
         per sample, whether computed, shared or taken from the cache.
     :param unique_nodes: operator nodes actually computed (after hash-consing and folding).
     :param cache_hits: trees taken whole from the cache.
-    :param compile_seconds: time spent in Python and in building the DAG and program,
-        everything but the kernel.
-    :param kernel_seconds: time spent in the compiled kernel.
+    :param compile_seconds: time spent compiling the batch: encoding the trees, hash-consing
+        them into a DAG and allocating registers (not the numba compilation, done once).
+    :param kernel_seconds: time spent in the compiled kernel (all threads).
+    :param total_seconds: the whole call, cache look-ups and copies included.
     """
 
     values: np.ndarray
@@ -1004,6 +970,7 @@ class BatchResult:
     cache_hits: int
     compile_seconds: float
     kernel_seconds: float
+    total_seconds: float
 
 
 class BatchEvaluator:
@@ -1018,7 +985,7 @@ class BatchEvaluator:
 
     :param X: samples (N, q): one row per sample, the columns are the inputs (obs then act).
     :param dtype: working precision, ``np.float32`` (fast, see the module's note on
-        tolerance) or ``np.float64`` (matches :func:`evaluate_naive` to libm's last bit).
+        tolerance) or ``np.float64`` (agrees with :func:`evaluate_naive` to about 1e-12).
     :param cache_bytes: memory the whole-tree cache may hold (0 disables it).
     :param threads: threads for the kernel (default: the CPUs this process may use).
     :param chunk: samples per chunk (default: chosen so the scratch fits in L2).
@@ -1226,9 +1193,12 @@ class BatchEvaluator:
                 pending.setdefault(key, []).append(b)
             n_tokens += key.count(" ") + 1
         kernel_s = 0.0
+        compile_s = 0.0
         unique = 0
         if pending:
+            t1 = time.perf_counter()
             p = self._compile(list(pending))
+            compile_s = time.perf_counter() - t1
             unique = p.prog.shape[0]
             rows = list(pending.values())
             node_counts, kernel_s = self._run(p, zip(p.roots.tolist(), [r[0] for r in rows], strict=True), values)
@@ -1250,8 +1220,9 @@ class BatchEvaluator:
             node_evaluations=n_tokens * n,
             unique_nodes=unique,
             cache_hits=hits,
-            compile_seconds=time.perf_counter() - t0 - kernel_s,
+            compile_seconds=compile_s,
             kernel_seconds=kernel_s,
+            total_seconds=time.perf_counter() - t0,
         )
 
     def node_values(self, tree: Reward, indices: Sequence[int] | None = None) -> np.ndarray:
@@ -1281,8 +1252,10 @@ class StepEvaluator:
     """One tree compiled for one sample at a time (the per-environment-step path), float64.
 
     The tree is lowered to a small pre-order program once; each call runs a compiled sweep
-    over it into a preallocated buffer, so a call costs about a microsecond plus numba's
-    argument dispatch. Same semantics as :func:`evaluate_naive`, including sanitising.
+    over it into a preallocated buffer: a few microseconds a call, most of it numba's
+    argument dispatch. Same semantics as :func:`evaluate_naive`, including sanitising;
+    the values agree with it to about 1e-12 relative (libm and numpy may differ in the last
+    bit of sin, exp, ...). Not thread-safe: one evaluator per thread.
 
     :param reward: the tree; a :class:`HierarchicalReward` is flattened.
     """
@@ -1307,6 +1280,8 @@ class StepEvaluator:
         self._prog = prog
         self._cv = cv
         self._vals = np.zeros(n + 1, dtype=np.float64)
+        self._last = self._vals[:-1]
+        self._last.flags.writeable = False
         self._params = _params(np.dtype(np.float64))
         used = self.tree.variables()
         #: Fewest inputs a sample must have.
@@ -1345,6 +1320,12 @@ class StepEvaluator:
         return self._vals[idx]
 
     @property
+    def last_values(self) -> np.ndarray:
+        """Every node's value (pre-order) from the last call: a read-only view that the next
+        call overwrites, for callers that pick a few nodes per step without copying all."""
+        return self._last
+
+    @property
     def nonfinite(self) -> int:
         """Values sanitised during the last call."""
         return int(self._vals[-1])
@@ -1361,7 +1342,7 @@ def evaluate(reward: Reward, X: np.ndarray, dtype: type | np.dtype = np.float64)
     :param reward: a tree or a hierarchical reward (flattened).
     :param X: samples (N, q).
     :param dtype: working precision; float64 by default (agrees with
-        :func:`evaluate_naive` to libm's last bit).
+        :func:`evaluate_naive` to about 1e-12).
     :return: (N,) in ``dtype``.
     """
     return BatchEvaluator(X, dtype, cache_bytes=0).evaluate([reward]).values[0]

@@ -116,8 +116,9 @@ class StepExplainer:
         :param x: the inputs (q,) of the sample.
         :return: float64 (size,), padded with zeros; a new array.
         """
+        self._step(x)
         out = np.zeros(self.size, dtype=np.float64)
-        out[: self._idx.shape[0]] = self._step.node_values(x, self._idx)
+        out[: self._idx.shape[0]] = self._step.last_values[self._idx]
         return out
 
     def reward(self, x: np.ndarray) -> float:

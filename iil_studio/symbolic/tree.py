@@ -168,9 +168,13 @@ class Tree:
         object.__setattr__(tree, "tokens", tokens)
         return tree
 
+    @cached_property
+    def _prefix(self) -> str:
+        return " ".join(token_text(t) for t in self.tokens)
+
     def prefix(self) -> str:
         """The space-separated prefix form; a stable key for caches and files."""
-        return " ".join(token_text(t) for t in self.tokens)
+        return self._prefix
 
     def __len__(self) -> int:
         return len(self.tokens)
@@ -476,8 +480,10 @@ def random_tree(
     tokens: list[Token] = []
     open_slots = 1
     while open_slots:
-        room = max_length - len(tokens) - open_slots  # tokens we may add beyond one leaf per slot
-        fits = [o for o in ops if o.arity - 1 <= room]
+        # An operator of arity a takes this slot and opens a more: the tree then needs at
+        # least len + 1 + (open - 1 + a) tokens, which must stay within max_length.
+        room = max_length - len(tokens) - open_slots
+        fits = [o for o in ops if o.arity <= room]
         want_op = len(tokens) + open_slots < min_length or rng.random() > p_leaf
         if fits and want_op:
             op = fits[rng.integers(len(fits))]
