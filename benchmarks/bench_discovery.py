@@ -43,7 +43,9 @@ def bench_speed(X: np.ndarray, iterations: int, mode: str) -> dict:
     """Median seconds of sampling, evaluation and update per iteration."""
     ds, _ = planted_dataset(PLANTED_HOPPER[7], X)
     search = Discovery(ds, DiscoveryConfig(mode=mode, holdout=0.0, max_samples=10_000, seed=0))
-    times: dict[str, list[float]] = {"sample": [], "evaluate": [], "update": [], "total": []}
+    # "total" is sample + evaluate + update of the generator; "with_mutations" is a whole
+    # search iteration, which also evaluates the offspring of elite trees.
+    times: dict[str, list[float]] = {"sample": [], "evaluate": [], "update": [], "total": [], "with_mutations": []}
     if mode == "flat":
         lvl = search.flat
         for i in range(iterations + 2):
@@ -54,16 +56,18 @@ def bench_speed(X: np.ndarray, iterations: int, mode: str) -> dict:
             t2 = time.perf_counter()
             lvl.pg.step(batch, r[None, :])
             t3 = time.perf_counter()
+            search._flat_iteration()
+            t4 = time.perf_counter()
             if i >= 2:  # the first iterations pay for JIT compilation
-                for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2, t3 - t0)):
+                for k, v in zip(times, (t1 - t0, t2 - t1, t3 - t2, t3 - t0, t4 - t3)):
                     times[k].append(v)
     else:
         for i in range(iterations + 2):
             t0 = time.perf_counter()
             search._hierarchical_iteration()
             if i >= 2:
-                times["total"].append(time.perf_counter() - t0)
-        del times["sample"], times["evaluate"], times["update"]
+                times["with_mutations"].append(time.perf_counter() - t0)
+        del times["sample"], times["evaluate"], times["update"], times["total"]
     return {k: statistics.median(v) for k, v in times.items()} | {"samples": search.fit_data.n, "mode": mode}
 
 
@@ -192,6 +196,7 @@ def main() -> None:
     ap.add_argument("--only", default="speed,recovery,gplearn,noise", help="comma-separated parts to run")
     ap.add_argument("--exprs", type=int, default=len(PLANTED_HOPPER), help="use the first N planted expressions")
     ap.add_argument("--noise-p", type=float, default=0.1)
+    ap.add_argument("--noise-budget", type=float, default=None, help="seconds per noisy search (default --budget)")
     args = ap.parse_args()
     parts = set(args.only.split(","))
     X = collect_transitions("Hopper-v5", 15_000, seed=args.seed)
@@ -202,10 +207,9 @@ def main() -> None:
             bench_speed(X, args.speed_iterations, "hierarchical"),
         ]
         for s in out["speed"]:
-            split = "  ".join(f"{k} {1000 * s[k]:.1f} ms" for k in ("sample", "evaluate", "update") if k in s)
-            print(
-                f"speed [{s['mode']}] per iteration: total {1000 * s['total']:.1f} ms  {split}  ({s['samples']} samples)"
-            )
+            keys = ("total", "sample", "evaluate", "update", "with_mutations")
+            split = "  ".join(f"{k} {1000 * s[k]:.1f} ms" for k in keys if k in s)
+            print(f"speed [{s['mode']}] per iteration: {split}  ({s['samples']} samples)")
     suites = {}
     exprs = PLANTED_HOPPER[: args.exprs]
     for name in ("recovery", "noise"):
@@ -217,8 +221,9 @@ def main() -> None:
             train, heldout = clean.split(0.2, args.seed)
             data = add_noise(train, args.noise_p, 1.0, args.seed) if name == "noise" else train
             row = {"planted": expr}
+            budget = args.noise_budget if name == "noise" and args.noise_budget else args.budget
             for mode in ("flat", "hierarchical"):
-                row[mode] = run_ours(data, planted, heldout, mode, args.budget, args.seed)
+                row[mode] = run_ours(data, planted, heldout, mode, budget, args.seed)
             if name == "recovery" and "gplearn" in parts:
                 row["gplearn"] = run_gplearn(data, heldout, args.budget, args.seed)
             rows.append(row)

@@ -52,10 +52,10 @@ def test_callback_stops_and_state_resumes(tmp_path):
         seen.append(p.iteration)
         return p.iteration < 3
 
-    res = discover(ds, small("hierarchical"), cb)
+    res = discover(ds, small("hierarchical", stop_r=2.0), cb)
     assert res.stopped == "callback" and res.iterations == 3 and seen == [1, 2, 3]
     res.discovery.save_state(tmp_path / "s.pt")
-    more = discover(ds, small("hierarchical", max_iterations=2), resume=tmp_path / "s.pt")
+    more = discover(ds, small("hierarchical", max_iterations=2, stop_r=2.0), resume=tmp_path / "s.pt")
     assert more.iterations == 5
     assert more.history[:3] == res.history
     assert more.discovery.best_r >= res.discovery.best_r
@@ -63,10 +63,10 @@ def test_callback_stops_and_state_resumes(tmp_path):
 
 def test_resume_is_equivalent_to_running_on(tmp_path):
     ds = planted("sin(speed) + n2(angle)")
-    straight = discover(ds, small("flat", max_iterations=6, seed=1))
-    first = discover(ds, small("flat", max_iterations=3, seed=1))
+    straight = discover(ds, small("flat", max_iterations=6, seed=1, stop_r=2.0))
+    first = discover(ds, small("flat", max_iterations=3, seed=1, stop_r=2.0))
     first.discovery.save_state(tmp_path / "s.pt")
-    resumed = discover(ds, small("flat", max_iterations=3), resume=tmp_path / "s.pt")
+    resumed = discover(ds, small("flat", max_iterations=3, stop_r=2.0), resume=tmp_path / "s.pt")
     assert [h["best_r"] for h in resumed.history] == [h["best_r"] for h in straight.history]
 
 

@@ -25,6 +25,7 @@ from iil_studio.discovery.dataset import CostDataset, DatasetError
 from iil_studio.discovery.generator import GeneratorBank, TreeBatch
 from iil_studio.discovery.hall_of_fame import HallOfFame, reward_key
 from iil_studio.discovery.library import TokenLibrary
+from iil_studio.discovery.mutation import offspring
 from iil_studio.discovery.policy_gradient import PolicyGradient, UpdateRule
 from iil_studio.discovery.training_signal import FitMetrics, fit_metrics, nrmse_batch, training_signal
 from iil_studio.symbolic.errors import RewardError
@@ -92,6 +93,8 @@ class DiscoveryConfig:
     :param warm_start_steps: supervised steps that fit the generators to a warm-start tree.
     :param replay_size: each generator's best trees so far that join every update (as
         DSO's priority-queue training; 0: off).
+    :param mutations: offspring of elite trees (mutation and crossover, see
+        :mod:`iil_studio.discovery.mutation`) evaluated beside each generator batch (0: off).
     :param length_loc: soft length prior: operators are discouraged past this position
         (``None``: off).
     """
@@ -123,6 +126,7 @@ class DiscoveryConfig:
     fit_constants: bool = False
     warm_start_steps: int = 200
     replay_size: int = 10
+    mutations: int = 256
     length_loc: float | None = 10.0
 
     def __post_init__(self) -> None:
@@ -258,19 +262,29 @@ class _Level:
         batch = self.bank.sample(n, rng)
         return batch, batch.trees(self.lib)
 
+    def remember(self, k: int, trees: Sequence[Tree], r: np.ndarray) -> None:
+        """Keep generator ``k``'s ``replay_size`` best distinct trees seen so far."""
+        size = self.cfg.replay_size
+        if size <= 0:
+            return
+        mem = self.memory[k]
+        for i in np.argsort(-r)[:size]:
+            key = trees[i].prefix()
+            if key not in mem or mem[key][0] < r[i]:
+                mem[key] = (float(r[i]), trees[i])
+        if len(mem) > size:
+            self.memory[k] = dict(sorted(mem.items(), key=lambda kv: -kv[1][0])[:size])
+
+    def elites(self, k: int) -> list[Tree]:
+        """Generator ``k``'s remembered trees, best first."""
+        return [t for _, t in sorted(self.memory[k].values(), key=lambda v: -v[0])]
+
     def update(self, batch: TreeBatch, trees: list[list[Tree]], r: np.ndarray, first: np.ndarray) -> None:
         """Remember each generator's best trees, then take one policy-gradient step."""
-        size = self.cfg.replay_size
         replay = replay_r = None
-        if size > 0:
+        if self.cfg.replay_size > 0:
             for k, row in enumerate(trees):
-                mem = self.memory[k]
-                for i in np.argsort(-r[k])[:size]:
-                    key = row[i].prefix()
-                    if key not in mem or mem[key][0] < r[k, i]:
-                        mem[key] = (float(r[k, i]), row[i])
-                if len(mem) > size:
-                    self.memory[k] = dict(sorted(mem.items(), key=lambda kv: -kv[1][0])[:size])
+                self.remember(k, row, r[k])
             # Equal counts per generator: generators with fewer remembered trees repeat their best.
             m = max(len(mem) for mem in self.memory)
             rows = []
@@ -395,6 +409,16 @@ class Discovery:
         self._offer(row, r)
         first = _first_occurrences([[t.prefix() for t in row]])
         self.flat.update(batch, trees, r[None, :], first)
+        if self.cfg.mutations > 0:
+            elites = self.flat.elites(0)
+            best = as_tree(self.best)
+            kids = offspring([best, *elites] if best not in elites else elites, self.flat.lib, self.rng,
+                             self.cfg.mutations)
+            if kids:
+                r_kids = self._score(kids)
+                self._offer(kids, r_kids)
+                self.flat.remember(0, kids, r_kids)
+                r = np.concatenate([r, r_kids])
         return float(r.max()), float(first.mean())
 
     def _hierarchical_iteration(self) -> tuple[float, float]:
@@ -434,8 +458,43 @@ class Discovery:
             self._offer([combo], self._score([combo.flatten()]))
         first_lo = _first_occurrences([[t.prefix() for t in row] for row in lo_trees])
         self.lo.update(lb, lo_trees, r_lo, first_lo)
+        r_mut = self._mutate_hierarchical() if cfg.mutations > 0 else np.zeros(1)
+        r_hi = np.concatenate([r_hi, r_mut])
         n_unique = first_hi.sum() + first_lo.sum()
         return float(max(r_hi.max(), r_lo.max())), float(n_unique / (first_hi.size + first_lo.size))
+
+    def _mutate_hierarchical(self) -> np.ndarray:
+        """Offspring of the best HI tree and of the LO trees it uses, each tried in the
+        best reward; the good ones are remembered by the generator that owns the tree."""
+        best = self.best
+        assert isinstance(best, HierarchicalReward)
+        n = self.cfg.mutations
+        refs = sorted(best.hi.refs())
+        hi_kids = offspring([best.hi, *self.hi.elites(0)], self.hi.lib, self.rng, n // 2 if refs else n)
+        lo_kids = {
+            k: offspring([best.lo[k - 1], *self.lo.elites(k - 1)], self.lo.lib, self.rng, (n // 2) // len(refs))
+            for k in refs
+        }
+        flat = [flatten_trees(h, best.lo) for h in hi_kids]
+        owners: list[tuple[int, Tree]] = [(0, h) for h in hi_kids]
+        for k, kids in lo_kids.items():
+            for t in kids:
+                los = list(best.lo)
+                los[k - 1] = t
+                flat.append(flatten_trees(best.hi, los))
+                owners.append((k, t))
+        if not flat:
+            return np.zeros(1)
+        r = self._score(flat)
+        self._offer(lambda i: best.with_hi(owners[i][1]) if owners[i][0] == 0 else best.with_lo(*owners[i]), r)
+        nh = len(hi_kids)
+        if nh:
+            self.hi.remember(0, hi_kids, r[:nh])
+        pos = nh
+        for k, kids in lo_kids.items():
+            self.lo.remember(k - 1, kids, r[pos : pos + len(kids)])
+            pos += len(kids)
+        return r
 
     # -- the loop -----------------------------------------------------------------------
     def run(
