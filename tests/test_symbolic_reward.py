@@ -1,0 +1,208 @@
+"""Stage 3, the environment side: the symbolic bonus as SB3's VecNormalize would normalise it,
+hot swaps with versions, no non-finite reward ever, and the window of explanations."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium import spaces
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from iil_studio.agent import SymbolicRewardWrapper, steps_per_second
+from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.explain import explain, explanation_size
+from iil_studio.symbolic.text import parse
+from iil_studio.symbolic.tree import HierarchicalReward
+from iil_studio.tasks import task_inputs
+
+ENV = "InvertedPendulum-v5"
+INPUTS = task_inputs(ENV)
+P = explanation_size(3)
+
+
+def _wrapped(reward: str | None, **kwargs: Any) -> SymbolicRewardWrapper:
+    tree = None if reward is None else parse(reward, INPUTS)
+    return SymbolicRewardWrapper(gym.make(ENV), tree, **kwargs)
+
+
+def _rollout(env: gym.Env, n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray, Any, float, dict]]:
+    """(obs the action was taken in, action, next obs, reward, info) of ``n`` random steps."""
+    env.action_space.seed(seed)
+    obs, _ = env.reset(seed=seed)
+    out = []
+    for _ in range(n):
+        act = env.action_space.sample()
+        nxt, reward, terminated, truncated, info = env.step(act)
+        out.append((obs, act, nxt, reward, info))
+        obs = env.reset()[0] if terminated or truncated else nxt
+    return out
+
+
+def test_bonus_is_beta_b_over_sigma_as_vecnormalize_computes_it():
+    steps = _rollout(_wrapped("pole_angle * 0.5 + cart_force", beta=0.3), 300)
+    # The same bonus, normalised by SB3 itself: b as the reward of a VecNormalize'd env.
+    raw = VecNormalize(
+        DummyVecEnv([lambda: _wrapped("pole_angle * 0.5 + cart_force", beta=1.0, task_reward=False, normalize=False)]),
+        norm_obs=False,
+        norm_reward=True,
+        gamma=0.99,
+    )
+    raw.seed(0)
+    raw.action_space.seed(0)
+    raw.reset()
+    episodes = 0
+    for obs, act, _, reward, info in steps:
+        b = 0.5 * obs[1] + act[0]
+        assert info["symbolic_bonus"] == pytest.approx(b, rel=1e-12, abs=1e-15)
+        assert info["reward_version"] == 0
+        _, normalised, done, _ = raw.step(act[None])
+        # VecEnv rewards are float32
+        assert reward == pytest.approx(info["task_reward"] + 0.3 * normalised[0], rel=1e-6, abs=1e-6)
+        episodes += int(done[0])
+    assert episodes >= 3  # the running return was reset at episode ends on both sides
+
+
+def test_options_unnormalised_and_without_task_reward():
+    for obs, _, _, reward, info in _rollout(_wrapped("pole_angle * 0.5", beta=0.3, normalize=False), 50):
+        assert reward == pytest.approx(info["task_reward"] + 0.3 * 0.5 * obs[1], rel=1e-12, abs=1e-15)
+    env = _wrapped("pole_angle * 0.5", beta=0.3, task_reward=False)
+    for *_, reward, _ in _rollout(env, 50):
+        # sigma after the update of this step; it is the one the reward was divided by
+        assert abs(reward) <= 0.3 * 10.0 + 1e-12
+    assert reward == pytest.approx(0.3 * info["symbolic_bonus"] / env.bonus_std, rel=1e-9)
+    # beta = 0 (iil-e): the task reward alone
+    for *_, reward, info in _rollout(_wrapped("pole_angle * 0.5", beta=0.0), 30):
+        assert reward == info["task_reward"]
+
+
+def test_swap_mid_episode_takes_effect_on_the_next_step():
+    env = _wrapped("pole_angle * 0.5", normalize=False, beta=1.0, task_reward=False)
+    env.action_space.seed(1)
+    obs, info = env.reset(seed=1)
+    assert info["reward_version"] == 0
+    for _ in range(3):
+        obs, reward, *_, info = env.step(np.zeros(1))
+    assert info["reward_version"] == 0
+    env.set_reward(parse("cart_position * 2.0 + cart_force", INPUTS), version=7)
+    act = np.array([0.25])
+    nxt, reward, terminated, truncated, info = env.step(act)
+    assert not (terminated or truncated)
+    assert info["reward_version"] == 7
+    assert reward == pytest.approx(2.0 * obs[0] + 0.25, rel=1e-12)
+    assert env.step(act)[-1]["reward_version"] == 7
+    with pytest.raises(RewardError, match="s5"):
+        env.set_reward(parse("s5"), version=8)
+    with pytest.raises(RewardError, match="integer"):
+        env.set_reward(parse("s0"), version=1.5)  # type: ignore[arg-type]
+    assert env.version == 7  # a refused swap leaves the reward as it was
+    env.set_reward(None, version=9)
+    assert env.step(act)[1] == 0.0
+    # A hierarchical reward runs as its flattened tree.
+    env.set_reward(HierarchicalReward(parse("x1 - s0", max_ref=1), (parse("s1 * 0.5"),)), version=10)
+    obs = env.step(act)[0]
+    reward = env.step(act)[1]
+    assert reward == pytest.approx(0.5 * obs[1] - obs[0], rel=1e-12)
+
+
+class _BrokenEnv(gym.Env):
+    """Observations and task rewards that turn NaN, ±inf and huge."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (2,), np.float64)
+    action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+    BAD = (np.nan, np.inf, -np.inf, 1e300, 1.0)
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.t = 0
+        return np.ones(2), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.t += 1
+        bad = self.BAD[self.t % len(self.BAD)]
+        return np.array([bad, 2.0]), (np.nan if self.t % 3 == 0 else 1.0), False, self.t >= 40, {}
+
+
+@pytest.mark.parametrize(
+    ("reward", "sanitises"),
+    [
+        ("n2(n2(n2(n2(exp(80 + s1)))))", True),  # overflows to inf at the root: the evaluator gives 0
+        ("n2(n2(n2(exp(80 + s1))))", False),  # 8e277: finite, beyond any variance's range
+        ("log(s0 - s0) + inv(s0 - s0) + s0 / (s1 - s1) + sqrt(s0) * tan(s0)", True),  # NaN and inf inputs
+        ("mult_by_10(mult_by_10(n2(n2(n2(n2(mult_by_10(mult_by_10(s0))))))))", True),
+    ],
+)
+def test_no_non_finite_reward_or_observation_ever(reward, sanitises):
+    env = SymbolicRewardWrapper(_BrokenEnv(), parse(reward), explanations=True, window=3)
+    obs, _ = env.reset(seed=0)
+    sanitised = 0
+    for _ in range(80):
+        obs, r, terminated, truncated, info = env.step(np.array([0.5], dtype=np.float32))
+        assert np.isfinite(r) and isinstance(r, float)
+        assert np.all(np.isfinite(obs[2:])) and np.all(np.abs(obs[2:]) <= env.value_bound)
+        assert np.isfinite(info["symbolic_bonus"])
+        assert info["reward_guarded"] == (not np.isfinite(info["task_reward"]))
+        sanitised += info["symbolic_nonfinite"]
+        if terminated or truncated:
+            obs, _ = env.reset()
+    assert env.guarded_rewards > 0 and env.nonfinite_values == sanitised and (sanitised > 0) == sanitises
+    assert np.isfinite(env.bonus_std)
+
+
+def test_huge_bonus_is_clipped_before_the_statistics():
+    env = _wrapped("n2(n2(n2(exp(80 + pole_angle))))", beta=1.0)
+    for *_, reward, info in _rollout(env, 50):
+        assert info["symbolic_bonus"] > 1e270 and info["symbolic_nonfinite"] == 0
+        assert np.isfinite(reward) and abs(reward - info["task_reward"]) <= 10.0
+    assert np.isfinite(env.bonus_std)
+
+
+def test_explanation_window_holds_the_previous_explanations_newest_last():
+    window = 4
+    tree = parse("if_then_else(pole_angle * 0.5, sin(cart_velocity), greater_than(cart_force, 0.1)) + cart_position", INPUTS)
+    env = SymbolicRewardWrapper(gym.make(ENV), tree, explanations=True, window=window)
+    assert env.observation_space.shape == (4 + window * P,)
+    assert env.explanation_layout.size == 4 + window * P
+    rng = np.random.default_rng(0)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (4 + window * P,) and not obs[4:].any()
+    assert obs in env.observation_space
+    history: list[np.ndarray] = []
+    for _ in range(7):
+        act = rng.uniform(-0.3, 0.3, 1).astype(np.float32)  # small pushes: the pole stays up
+        x_prev = np.concatenate((obs[:4], act))  # the (s, a) of this step
+        obs, _, terminated, truncated, info = env.step(act)
+        assert not (terminated or truncated)
+        history.append(explain(tree, x_prev[None])[0])
+        expected = np.zeros((window, P))
+        recent = history[-window:]
+        expected[window - len(recent) :] = recent
+        got = obs[4:].reshape(window, P)
+        np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(env.explanation_window(), got)
+        assert got[-1, 0] == info["symbolic_bonus"]  # slot 0 is the root: b itself
+    obs, _ = env.reset()
+    assert not obs[4:].any() and not env.explanation_window().any()
+
+
+def test_explanation_follows_a_swap_and_padding_is_cleared():
+    big = parse("add(sub(s0, s1), mul(s2, s3))")  # 7 nodes, all at depth <= 2
+    env = SymbolicRewardWrapper(gym.make(ENV), big, explanations=True, window=2)
+    env.reset(seed=0)
+    obs, *_ = env.step(np.zeros(1))
+    assert np.count_nonzero(obs[4 + P :]) > 1
+    env.set_reward(parse("s0"), version=1)
+    x = obs[:4]
+    obs, *_ = env.step(np.zeros(1))
+    newest = obs[4 + P :]
+    assert newest[0] == x[0] and not newest[1:].any()
+    env.set_reward(None, version=2)
+    obs, *_ = env.step(np.zeros(1))
+    assert not obs[4 + P :].any() and newest[0] == obs[4 : 4 + P][0]
+
+
+def test_steps_per_second_measures_a_wrapped_env():
+    rate = steps_per_second(_wrapped("pole_angle * 0.5", explanations=True), 200)
+    assert rate > 100
