@@ -110,13 +110,24 @@ def run_ours(ds: CostDataset, planted: Tree, clean_heldout: CostDataset, mode: s
 def _gp_functions():
     from gplearn.functions import make_function
 
-    def w(fn, name, arity):
-        def safe(*a):
-            with np.errstate(all="ignore"):
-                out = fn(*a)
-            return np.where(np.isfinite(out), out, 0.0)
+    def finite(out):
+        return np.where(np.isfinite(out), out, 0.0)
 
-        return make_function(function=safe, name=name, arity=arity, wrap=False)
+    def w(fn, name, arity):
+        # gplearn reads the arity from the signature, so each wrapper names its arguments.
+        def safe1(a):
+            with np.errstate(all="ignore"):
+                return finite(fn(a))
+
+        def safe2(a, b):
+            with np.errstate(all="ignore"):
+                return finite(fn(a, b))
+
+        def safe3(a, b, c):
+            with np.errstate(all="ignore"):
+                return finite(fn(a, b, c))
+
+        return make_function(function=(safe1, safe2, safe3)[arity - 1], name=name, arity=arity, wrap=False)
 
     return [
         "add",

@@ -8,7 +8,11 @@ Usable on its own::
 """
 
 from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.evaluate import BatchEvaluator, StepEvaluator, compile_step, evaluate, evaluate_naive
+from iil_studio.symbolic.explain import StepExplainer, explain, explanation_size
+from iil_studio.symbolic.files import RewardFile, load_reward, save_reward
 from iil_studio.symbolic.operators import OPERATOR_NAMES, OPERATORS, PAPER_CONSTANTS, Operator
+from iil_studio.symbolic.text import parse, to_infix, to_latex, to_sympy
 from iil_studio.symbolic.tree import (
     Const,
     HierarchicalReward,
@@ -27,6 +31,21 @@ from iil_studio.symbolic.tree import (
 )
 
 __all__ = [
+    "BatchEvaluator",
+    "RewardFile",
+    "StepEvaluator",
+    "StepExplainer",
+    "compile_step",
+    "evaluate",
+    "evaluate_naive",
+    "explain",
+    "explanation_size",
+    "load_reward",
+    "parse",
+    "save_reward",
+    "to_infix",
+    "to_latex",
+    "to_sympy",
     "OPERATORS",
     "OPERATOR_NAMES",
     "PAPER_CONSTANTS",
