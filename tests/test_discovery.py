@@ -102,3 +102,14 @@ def test_bad_config():
         DiscoveryConfig(operators=("add", "frobnicate"))
     with pytest.raises(DiscoveryError, match="mode"):
         DiscoveryConfig(mode="deep")
+
+
+def test_constant_refinement_fits_a_smooth_constant():
+    from iil_studio.discovery.constants import constants_of, refine
+
+    ds = planted("speed * 0.7 + sin(height)")
+    start = parse("speed * 0.5 + sin(height)", ds.inputs)
+    fitted = refine(start, ds.X[:1000], ds.cost[:1000])
+    assert constants_of(fitted) == pytest.approx([0.7], abs=1e-6)
+    h = decompose(parse("speed * 0.5 + n2(height * 0.5)", ds.inputs), 2, 15)
+    assert constants_of(h).size == 2 and isinstance(refine(h, ds.X[:500], ds.cost[:500]), HierarchicalReward)

@@ -511,6 +511,16 @@ _SCREEN_POINTS = 256
 _SCREEN_TOLERANCE = 1e-6
 
 
+def _iverson_evaluate(cls, condition):
+    import sympy
+
+    if condition is sympy.true:
+        return sympy.S.One
+    if condition is sympy.false:
+        return sympy.S.Zero
+    return None
+
+
 @functools.cache
 def _iverson() -> type:
     import sympy
@@ -521,13 +531,8 @@ def _iverson() -> type:
         nargs = 1
         is_real = True
 
-        @classmethod
-        def eval(cls, condition):
-            if condition is sympy.true:
-                return sympy.S.One
-            if condition is sympy.false:
-                return sympy.S.Zero
-            return None
+        # sympy.Function's automatic-evaluation hook (nothing to do with Python's eval).
+        eval = classmethod(_iverson_evaluate)
 
         def _latex(self, printer, exp=None):
             text = rf"\left[{printer._print(self.args[0])}\right]"
