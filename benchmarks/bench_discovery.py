@@ -10,6 +10,8 @@
   time to recovery is when the best tree first met that;
 * gplearn — ``SymbolicRegressor`` (standing for the paper's PPO-GP) on the same data with
   the same wall-clock budget, given our logic operators as custom functions;
+* rules — risk-seeking against REINFORCE (flat searches of ``--rules-budget`` seconds),
+  the measurement behind the default update rule;
 * noise — the suite again with Gaussian noise on the cost (paper, section 4.4.4): with
   probability ``--noise-p`` per sample, noise of std = RMS(c); recovery is checked
   against the clean held-out cost.
@@ -78,9 +80,10 @@ def _recovered(tree: Tree, planted: Tree, heldout: CostDataset) -> tuple[bool, f
     return bool(equivalent(tree, planted)), r
 
 
-def run_ours(ds: CostDataset, planted: Tree, clean_heldout: CostDataset, mode: str, budget: float, seed: int) -> dict:
+def run_ours(ds: CostDataset, planted: Tree, clean_heldout: CostDataset, mode: str, budget: float, seed: int,
+             rule: str = "risk_seeking") -> dict:
     """One search; stops as soon as the best tree counts as recovered."""
-    search = Discovery(ds, DiscoveryConfig(mode=mode, budget_seconds=budget, seed=seed))
+    search = Discovery(ds, DiscoveryConfig(mode=mode, budget_seconds=budget, seed=seed, update_rule=rule))
     found: dict = {}
     last = {"key": None}
 
@@ -204,10 +207,12 @@ def main() -> None:
     ap.add_argument("--budget", type=float, default=60.0, help="seconds per search (default 60)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--speed-iterations", type=int, default=20)
-    ap.add_argument("--only", default="speed,recovery,gplearn,noise", help="comma-separated parts to run")
+    ap.add_argument("--only", default="speed,recovery,gplearn,noise,rules", help="comma-separated parts to run")
     ap.add_argument("--exprs", type=int, default=len(PLANTED_HOPPER), help="use the first N planted expressions")
     ap.add_argument("--noise-p", type=float, default=0.1)
     ap.add_argument("--noise-budget", type=float, default=None, help="seconds per noisy search (default --budget)")
+    ap.add_argument("--rules-budget", type=float, default=20.0,
+                    help="seconds per search when comparing the update rules (part 'rules', flat searches)")
     args = ap.parse_args()
     parts = set(args.only.split(","))
     X = collect_transitions("Hopper-v5", 15_000, seed=args.seed)
@@ -257,10 +262,27 @@ def main() -> None:
                     "median_time": statistics.median(times) if times else None,
                 }
                 print(
-                    f"{name} {m}: {summary[m]['recovered']}/{len(got)} recovered within {args.budget:.0f} s"
+                    f"{name} {m}: {summary[m]['recovered']}/{len(got)} recovered within {budget:.0f} s"
                     + (f", median time {summary[m]['median_time']:.1f} s" if times else "")
                 )
-        suites[name] = {"rows": rows, "summary": summary}
+        suites[name] = {"rows": rows, "summary": summary, "budget": budget}
+    if "rules" in parts:
+        # The update-rule comparison behind the default: flat searches, same data and budget.
+        rows = []
+        for expr in exprs:
+            clean, planted = planted_dataset(expr, X)
+            train, heldout = clean.split(0.2, args.seed)
+            row = {"planted": expr}
+            for rule in ("risk_seeking", "reinforce"):
+                row[rule] = run_ours(train, planted, heldout, "flat", args.rules_budget, args.seed, rule)
+            rows.append(row)
+            print(f"rules    {expr:70.70}  " + "  ".join(
+                f"{rule}: {'yes' if row[rule]['recovered'] else 'no '} R={row[rule]['heldout_r']:.4f}"
+                for rule in ("risk_seeking", "reinforce")), flush=True)
+        summary = {rule: sum(r[rule]["recovered"] for r in rows) for rule in ("risk_seeking", "reinforce")}
+        for rule, n in summary.items():
+            print(f"rules {rule}: {n}/{len(rows)} recovered within {args.rules_budget:.0f} s (flat)")
+        suites["rules"] = {"rows": rows, "summary": summary, "budget": args.rules_budget}
     out.update(suites)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
