@@ -90,3 +90,19 @@ def test_show_prints_every_form():
     assert res.returncode == 0, res.stderr
     for part in ("infix:", "prefix:", "latex:", "simplified:", "root.0.0", "explanation"):
         assert part in res.stdout
+
+
+def test_checkpoint_resume_and_warm_start(tmp_path, data_csv):
+    state, tree = tmp_path / "s.pt", tmp_path / "t.json"
+    common = ["--flat", "--ops", "add,sin,cos", "--quiet", "--budget-seconds", "60"]
+    res = cli("discover", str(data_csv), "--iterations", "2", "--checkpoint", str(state), "--out", str(tree), *common)
+    assert res.returncode == 0, res.stderr
+    assert "2 iterations" in res.stdout and state.exists()
+    res = cli("discover", str(data_csv), "--iterations", "1", "--resume", str(state), *common)
+    assert res.returncode == 0, res.stderr
+    assert "3 iterations" in res.stdout
+    res = cli("discover", str(data_csv), "--iterations", "1", "--warm-start", str(tree), *common)
+    assert res.returncode == 0, res.stderr
+    (tmp_path / "bad.pt").write_text("not a state")
+    res = cli("discover", str(data_csv), "--resume", str(tmp_path / "bad.pt"), *common)
+    assert res.returncode == 2 and "not a readable discovery state" in res.stderr

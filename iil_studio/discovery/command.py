@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from iil_studio.discovery.dataset import CostDataset, load_dataset
-from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryResult, Progress, discover
+from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryResult, Progress
 from iil_studio.discovery.training_signal import FitMetrics
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.operators import OPERATOR_NAMES
@@ -73,6 +73,8 @@ def format_metrics(name: str, m: FitMetrics | None) -> str:
 
 
 def _run_with_progress(dataset: CostDataset, cfg: DiscoveryConfig, args: argparse.Namespace) -> DiscoveryResult:
+    """Run the search under a progress bar; Ctrl-C stops it and keeps the best reward
+    found so far (and the search state, with ``--checkpoint``)."""
     from rich.progress import BarColumn, TextColumn, TimeElapsedColumn
     from rich.progress import Progress as Bar
 
@@ -81,21 +83,30 @@ def _run_with_progress(dataset: CostDataset, cfg: DiscoveryConfig, args: argpars
         from iil_studio.symbolic.files import load_reward
 
         warm = load_reward(args.warm_start).reward
-    resume = None
     if args.resume is not None:
-        resume = Discovery.load_state(args.resume, dataset)
+        if warm is not None:
+            raise RewardError("give either --warm-start or --resume, not both")
+        search = Discovery.load_state(args.resume, dataset)
+    else:
+        search = Discovery(dataset, cfg, warm)
+    start_elapsed = search.elapsed
     columns = [TextColumn("discover"), BarColumn(), TextColumn("{task.description}"), TimeElapsedColumn()]
     with Bar(*columns, disable=args.quiet, transient=False) as bar:
         task = bar.add_task("starting", total=cfg.budget_seconds)
-        start_elapsed = resume.elapsed if resume else 0.0
 
         def on_progress(p: Progress) -> None:
-            bar.update(task, completed=p.elapsed - start_elapsed,
-                       description=f"it {p.iteration}  best R {p.best_r:.5f}")
+            bar.update(task, completed=p.elapsed - start_elapsed, description=f"it {p.iteration}  best R {p.best_r:.5f}")
 
-        result = discover(dataset, cfg, on_progress, warm_start=warm, resume=resume)
+        try:
+            stopped = search.run(cfg.budget_seconds, cfg.max_iterations, on_progress)
+        except KeyboardInterrupt:
+            stopped = "interrupted"
         bar.update(task, completed=cfg.budget_seconds)
-    return result
+    if cfg.fit_constants:
+        from iil_studio.discovery.constants import refine_best
+
+        refine_best(search)
+    return search.result(stopped)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -110,10 +121,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         dataset = load_dataset(args.data)
     cfg = _config(args)
-    try:
-        result = _run_with_progress(dataset, cfg, args)
-    except KeyboardInterrupt:
-        raise
+    result = _run_with_progress(dataset, cfg, args)
     search = result.discovery
     if args.checkpoint is not None:
         search.save_state(args.checkpoint)

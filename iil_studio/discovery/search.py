@@ -219,10 +219,8 @@ def decompose(tree: Tree, k: int, lo_max_length: int = LO_MAX_LENGTH) -> Hierarc
     """Split a flat tree into a HI tree over up to ``k`` LO trees: the largest arithmetic
     subtrees (2 … ``lo_max_length`` tokens, at least one input, no logic) become LO trees.
     Used to warm-start a hierarchical search from a person's flat tree."""
-    chosen: list[tuple[int, int]] = []
-    i, n = 0, len(tree)
     spans: list[tuple[int, int]] = []
-    for i in range(n):
+    for i in range(len(tree)):
         end = tree.subtree_end(i)
         toks = tree.tokens[i:end]
         if not 2 <= end - i <= lo_max_length:
