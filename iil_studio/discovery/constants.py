@@ -16,7 +16,6 @@ from typing import TYPE_CHECKING
 import numpy as np
 from scipy.optimize import least_squares
 
-from iil_studio.discovery.training_signal import nrmse_batch, training_signal
 from iil_studio.symbolic.tree import Const, HierarchicalReward, Reward, Tree, as_tree
 
 if TYPE_CHECKING:
@@ -75,6 +74,4 @@ def refine_best(search: Discovery) -> None:
     X, c = data.X[idx], data.cost[idx]
     candidates = [e.reward for e in search.hof.entries()[:REFINE_TOP]]
     refined = [refine(r, X, c) for r in candidates]
-    values = search.evaluator.evaluate([as_tree(r) for r in refined]).values
-    r = training_signal(nrmse_batch(values, search.cost))
-    search._offer(refined, np.asarray(r))
+    search._offer(refined, search._score([as_tree(r) for r in refined]))

@@ -615,12 +615,10 @@ class Discovery:
         for name, lvl in self._levels().items():
             saved = state["levels"][name]
             tokens = tuple(token_from_text(t) for t in saved["tokens"])
-            lvl.lib = TokenLibrary(tokens, saved["max_length"], lvl.lib.min_length)
-            lvl.bank = GeneratorBank(lvl.lib, lvl.bank.k, cfg.hidden, tanh_constant=cfg.tanh_constant,
-                                     temperature=cfg.temperature, length_loc=cfg.length_loc)
+            # The saved library may hold warm-start constants: rebuild the level on it.
+            lvl = _Level(TokenLibrary(tokens, saved["max_length"], lvl.lib.min_length), lvl.bank.k, cfg)
+            setattr(self, name, lvl)
             lvl.bank.load_state_dict(saved["bank"])
-            lvl.pg = PolicyGradient(lvl.bank, cfg.update_rule, cfg.lr, cfg.entropy_weight, cfg.epsilon,
-                                    cfg.baseline_decay)
             lvl.pg.load_state_dict(saved["pg"])
             lvl.memory = [{key: (r, Tree.from_prefix(key)) for key, r in mem} for mem in saved["memory"]]
         self.iteration = state["iteration"]
