@@ -9,7 +9,8 @@
   means R >= 0.999 on held-out samples or sympy equivalence with the planted tree; the
   time to recovery is when the best tree first met that;
 * gplearn — ``SymbolicRegressor`` (standing for the paper's PPO-GP) on the same data with
-  the same wall-clock budget, given our logic operators as custom functions;
+  the same wall-clock budget, built from our operators
+  (:mod:`iil_studio.discovery.genetic_programming`);
 * rules — risk-seeking against REINFORCE (flat searches of ``--rules-budget`` seconds),
   the measurement behind the default update rule;
 * noise — the suite again with Gaussian noise on the cost (paper, section 4.4.4): with
@@ -31,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from iil_studio.discovery import CostDataset, DiscoveryConfig
+from iil_studio.discovery.genetic_programming import fit_genetic_program
 from iil_studio.discovery.planted import PLANTED_HOPPER, add_noise, collect_transitions, planted_dataset
 from iil_studio.discovery.search import Discovery
 from iil_studio.discovery.training_signal import fit_metrics
@@ -110,94 +112,28 @@ def run_ours(ds: CostDataset, planted: Tree, clean_heldout: CostDataset, mode: s
     }
 
 
-def _gp_functions():
-    from gplearn.functions import make_function
-
-    def finite(out):
-        return np.where(np.isfinite(out), out, 0.0)
-
-    def w(fn, name, arity):
-        # gplearn reads the arity from the signature, so each wrapper names its arguments.
-        def safe1(a):
-            with np.errstate(all="ignore"):
-                return finite(fn(a))
-
-        def safe2(a, b):
-            with np.errstate(all="ignore"):
-                return finite(fn(a, b))
-
-        def safe3(a, b, c):
-            with np.errstate(all="ignore"):
-                return finite(fn(a, b, c))
-
-        return make_function(function=(safe1, safe2, safe3)[arity - 1], name=name, arity=arity, wrap=False)
-
-    return [
-        "add",
-        "sub",
-        "mul",
-        "div",
-        "sqrt",
-        "log",
-        "abs",
-        "neg",
-        "inv",
-        "max",
-        "min",
-        "sin",
-        "cos",
-        "tan",
-        w(np.tanh, "tanh", 1),
-        w(lambda a: np.exp(np.minimum(a, 80.0)), "exp", 1),
-        w(lambda a: a * a, "n2", 1),
-        w(lambda a: (a > 0).astype(float), "is_positive", 1),
-        w(lambda a: (a < 0).astype(float), "is_negative", 1),
-        w(lambda a, b: (a > b).astype(float), "greater_than", 2),
-        w(lambda a, b: (a < b).astype(float), "smaller_than", 2),
-        w(lambda a, b, c: np.where(c > 0, a, b), "if_then_else", 3),
-        w(lambda a: a * 10.0, "mult_by_10", 1),
-        w(lambda a: a / 10.0, "div_by_10", 1),
-    ]
-
-
 def run_gplearn(ds: CostDataset, clean_heldout: CostDataset, budget: float, seed: int) -> dict:
     """gplearn, one generation at a time (warm start) until the wall-clock budget is spent."""
-    from gplearn.genetic import SymbolicRegressor
-
-    X, y = ds.X, ds.cost
-    idx = np.random.default_rng(seed).permutation(ds.n)[:10_000]
-    X, y = X[idx], y[idx]
-    model = SymbolicRegressor(
-        population_size=1000,
-        generations=1,
-        function_set=_gp_functions(),
-        const_range=(-1.0, 1.0),
-        parsimony_coefficient=0.001,
-        random_state=seed,
-        n_jobs=1,
-        warm_start=True,
-        metric="rmse",
-    )
+    found: dict = {}
+    last: dict = {"key": None, "r": -math.inf}
     t0 = time.perf_counter()
-    gen = 0
-    found_at = None
-    r = -math.inf
-    while time.perf_counter() - t0 < budget:
-        gen += 1
-        model.set_params(generations=gen)
-        model.fit(X, y)
-        with np.errstate(all="ignore"):
-            pred = model.predict(clean_heldout.X)
-        r = fit_metrics(np.where(np.isfinite(pred), pred, 0.0), clean_heldout.cost).r
-        if r >= RECOVERED_R:
-            found_at = time.perf_counter() - t0
-            break
+
+    def cb(generation: int, tree: Tree, r: float) -> bool:
+        if tree != last["key"]:
+            last["key"] = tree
+            last["r"] = fit_metrics(evaluate(tree, clean_heldout.X), clean_heldout.cost).r
+            if last["r"] >= RECOVERED_R:
+                found["time"] = time.perf_counter() - t0
+                return False
+        return True
+
+    res = fit_genetic_program(ds, budget, seed, callback=cb)
     return {
-        "recovered": found_at is not None,
-        "time": found_at,
-        "heldout_r": r,
-        "best": str(model._program),
-        "generations": gen,
+        "recovered": "time" in found,
+        "time": found.get("time"),
+        "heldout_r": last["r"],
+        "best": to_infix(res.tree, ds.inputs),
+        "generations": res.generations,
     }
 
 

@@ -22,7 +22,21 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "discover": ("iil_studio.discovery.command", "find a symbolic reward tree that fits (obs, act, cost) data"),
     "score": ("iil_studio.discovery.score", "print R, RMSE and disagreement of a reward tree on a dataset"),
     "expert": ("iil_studio.demonstrations.command", "train a PPO teacher on a task and record expert demonstrations"),
+    "train": ("iil_studio.training.command", "run the imitation loop (Algorithm 2) headless in a session folder"),
 }
+
+
+def positive_int(text: str) -> int:
+    """argparse type: a whole number >= 1, also written as ``1e6``."""
+    try:
+        number = float(text) if "e" in text.lower() else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if number != int(number):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
+    if number < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
+    return int(number)
 
 
 class UserError(Exception):

@@ -37,6 +37,8 @@ drawn uniformly with replacement.
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -234,6 +236,17 @@ class PolicyBuffer:
         self._next = int((self._next + o.shape[0]) % self.capacity)
         self._size = min(self.capacity, self._size + o.shape[0])
 
+    def state_dict(self) -> dict[str, np.ndarray]:
+        """The filled part of the buffer in insertion order and its sampler state, for
+        :meth:`load_state_dict` (e.g. through ``np.savez``)."""
+        order = (self._next - self._size + np.arange(self._size)) % self.capacity
+        return {"obs": self._obs[order], "act": self._act[order], "capacity": np.array(self.capacity)}
+
+    def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
+        """Replace the contents by a :meth:`state_dict`'s (shapes are checked)."""
+        self._next = self._size = 0
+        self.add(state["obs"], state["act"])
+
     def sample(self, n: int, replace: bool = True,
                rng: np.random.Generator | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``n`` transitions drawn uniformly (copies of (obs, act)).
@@ -348,6 +361,20 @@ class ExpertCost:
         """:meth:`train_round` ``rounds`` times."""
         return [self.train_round(agent) for _ in range(rounds)]
 
+    def state_dict(self) -> dict:
+        """Discriminator, optimiser and sampler state, for ``torch.save`` and :meth:`load_state_dict`."""
+        return {"discriminator": self.discriminator.state_dict(), "optimizer": self.optimizer.state_dict(),
+                "rng": self._rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`state_dict` of a discriminator of the same shape."""
+        try:
+            self.discriminator.load_state_dict(state["discriminator"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self._rng.bit_generator.state = state["rng"]
+        except (KeyError, RuntimeError, ValueError, TypeError) as exc:
+            raise ExpertCostError(f"the saved discriminator does not fit this one ({exc})") from None
+
     @torch.no_grad()
     def logits(self, obs: object, act: object) -> np.ndarray:
         """Discriminator logits of (N, obs_dim) observations and (N, act_dim) actions, float64 (N,)."""
@@ -356,6 +383,30 @@ class ExpertCost:
         out = [self.discriminator(torch.from_numpy(o[i:i + _CHUNK]), torch.from_numpy(a[i:i + _CHUNK]))
                for i in range(0, o.shape[0], _CHUNK)]
         return torch.cat(out).double().numpy() if out else np.zeros(0)
+
+    def step_cost(self) -> Callable[[np.ndarray], float]:
+        """A frozen copy of the current D as a float64 numpy function of one (s, a) row:
+        the per-step cost of the ``gail`` baseline, about ten times cheaper than a torch
+        forward pass on a single row. Later training does not change the copy."""
+        disc = self.discriminator
+        weights = [(m.weight.detach().double().numpy().T.copy(), m.bias.detach().double().numpy().copy())
+                   for m in disc.mlp if isinstance(m, nn.Linear)]
+        act = np.tanh if isinstance(disc.mlp[1], nn.Tanh) else (lambda z: np.maximum(z, 0.0))
+        if disc.norm is not None:
+            mean = disc.norm.mean.numpy().copy()
+            scale = 1.0 / np.sqrt(disc.norm.var.numpy() + disc.norm.eps)
+        else:
+            mean, scale = 0.0, 1.0
+
+        def cost(x: np.ndarray) -> float:
+            h = (x - mean) * scale
+            for w, b in weights[:-1]:
+                h = act(h @ w + b)
+            w, b = weights[-1]
+            z = float(h @ w[:, 0] + b[0])
+            return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+
+        return cost
 
     def cost(self, obs: object, act: object) -> np.ndarray:
         """The expert cost c = D(s, a) = P(expert | s, a), in (0, 1)."""

@@ -250,6 +250,17 @@ class SymbolicRewardWrapper(gym.Wrapper):
         # (running return, mean, variance, count) of the returns of b.
         self._stats = (0.0, 0.0, 1.0, 1e-4)
 
+    def get_statistics(self) -> list[float]:
+        """The bonus normaliser's state (running return, mean, variance, count), for checkpoints."""
+        return [float(v) for v in self._stats]
+
+    def set_statistics(self, stats: list[float] | tuple[float, ...]) -> None:
+        """Restore a state from :meth:`get_statistics`."""
+        values = tuple(float(v) for v in stats)
+        if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[2] < 0 or values[3] <= 0:
+            raise RewardError(f"invalid bonus statistics {list(stats)!r}")
+        self._stats = values
+
     @property
     def bonus_std(self) -> float:
         """The current ``sigma`` that the bonus is divided by."""

@@ -19,31 +19,21 @@ import argparse
 import json
 from pathlib import Path
 
-from iil_studio.cli import UserError
-
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
+from iil_studio.cli import UserError, positive_int
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``iil-studio expert``."""
     p.add_argument("--env", required=True, metavar="ENV", help="task id, e.g. Hopper-v5 or iil_studio/HopperSparse-v0 "
                    "(a sparse variant trains and records in its dense base env)")
-    p.add_argument("--steps", type=_positive, default=None, metavar="N", help="teacher training steps (default: the task's)")
-    p.add_argument("--transitions", type=_positive, default=10_000, metavar="M", help="expert transitions M to record (default 10000)")
+    p.add_argument("--steps", type=positive_int, default=None, metavar="N", help="teacher training steps (default: the task's)")
+    p.add_argument("--transitions", type=positive_int, default=10_000, metavar="M", help="expert transitions M to record (default 10000)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training and recording (default 0)")
     p.add_argument("--out", type=Path, default=Path("demonstrations"), metavar="DIR", help="output folder (default ./demonstrations)")
-    p.add_argument("--eval-episodes", type=_positive, default=10, metavar="E",
+    p.add_argument("--eval-episodes", type=positive_int, default=10, metavar="E",
                    help="episodes of the teacher's return evaluation (default 10)")
     p.add_argument("--teacher", type=Path, default=None, metavar="ZIP", help="record from this saved teacher .zip instead of training")
-    p.add_argument("--threads", type=_positive, default=1, metavar="T",
+    p.add_argument("--threads", type=positive_int, default=1, metavar="T",
                    help="PyTorch threads (default 1: small MLPs train fastest on one thread)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 

@@ -321,14 +321,7 @@ class Discovery:
         self.dataset = dataset
         self.rng = np.random.default_rng(cfg.seed)
         torch.manual_seed(cfg.seed)
-        if cfg.holdout > 0 and dataset.n >= 10:
-            self.train, self.heldout = dataset.split(cfg.holdout, cfg.seed)
-        else:
-            self.train, self.heldout = dataset, None
-        idx = self.rng.permutation(self.train.n)[: cfg.max_samples]
-        self.fit_data = self.train.subset(np.sort(idx))
-        self.evaluator = BatchEvaluator(self.fit_data.X)
-        self.cost = self.fit_data.cost
+        self._set_data(dataset)
         self.hof = HallOfFame(cfg.hall_of_fame_size)
         self.history: list[dict] = []
         self.iteration = 0
@@ -378,6 +371,66 @@ class Discovery:
             self.best = HierarchicalReward(hi_best, tuple(lo_best), max(cfg.max_length, len(hi_best)), cfg.lo_max_length)
         self.best_r = float(self._score([as_tree(self.best)])[0])
         self.hof.add(self.best, self.best_r, 0)
+
+    def _set_data(self, dataset: CostDataset) -> None:
+        cfg = self.cfg
+        self.dataset = dataset
+        if cfg.holdout > 0 and dataset.n >= 10:
+            self.train, self.heldout = dataset.split(cfg.holdout, cfg.seed)
+        else:
+            self.train, self.heldout = dataset, None
+        idx = self.rng.permutation(self.train.n)[: cfg.max_samples]
+        self.fit_data = self.train.subset(np.sort(idx))
+        self.evaluator = BatchEvaluator(self.fit_data.X)
+        self.cost = self.fit_data.cost
+
+    def _fits_libraries(self, reward: Reward) -> bool:
+        if self.cfg.mode == "flat":
+            return isinstance(reward, Tree) and all(t in self.flat.lib.ids for t in reward.tokens)
+        if not isinstance(reward, HierarchicalReward) or len(reward.lo) > self.lo.bank.k:
+            return False
+        return (all(t in self.hi.lib.ids for t in reward.hi.tokens)
+                and all(t in self.lo.lib.ids for lo in reward.lo for t in lo.tokens))
+
+    def retarget(self, dataset: CostDataset, start: Reward | None = None) -> None:
+        """Continue this search on new data: Algorithm 2's fine-tuning after the expert
+        cost was refitted. The generators keep their weights; the hall of fame is rescored
+        on the new data; the best starts as ``start`` (default: the current best), so a
+        person's edit is where the search continues from, and the generators are first
+        fitted to produce it if it is not the current best.
+
+        :param dataset: the new (s, a, c) data, with the same inputs.
+        :param start: the reward in force (e.g. an edited one).
+        :raises DiscoveryError: if the inputs differ, or ``start`` uses tokens (a typed
+            constant) or a shape the generators cannot emit; build a new
+            :class:`Discovery` with ``warm_start=start`` then.
+        """
+        if dataset.q != self.dataset.q:
+            raise DiscoveryError(f"the new data has {dataset.q} inputs, the search {self.dataset.q}")
+        start = self.best if start is None else start
+        if not self._fits_libraries(start):
+            raise DiscoveryError("the start reward holds tokens or a shape outside the generators' libraries")
+        prev = self.best
+        edited = reward_key(start) != reward_key(prev)
+        self._set_data(dataset)
+        old = [e.reward for e in self.hof.entries()]
+        candidates = [start] + [c for c in old if reward_key(c) != reward_key(start)]
+        r = self._score([as_tree(c) for c in candidates])
+        self.hof = HallOfFame(self.cfg.hall_of_fame_size)
+        for c, v in zip(candidates, r):
+            self.hof.add(c, float(v), self.iteration)
+        self.best, self.best_r = start, float(r[0])
+        for lvl in self._levels().values():
+            # Remembered signals belong to the old data; replay restarts from the new best.
+            lvl.memory = [{} for _ in range(lvl.bank.k)]
+        if edited:
+            if isinstance(start, HierarchicalReward):
+                self._warm(self.hi, [start.hi])
+                # A reward with fewer LO trees leaves the remaining generators on their old best.
+                assert isinstance(prev, HierarchicalReward)
+                self._warm(self.lo, list(start.lo) + list(prev.lo[len(start.lo):self.lo.bank.k]))
+            else:
+                self._warm(self.flat, [start])
 
     # -- pieces of an iteration ---------------------------------------------------------
     def _warm(self, level: _Level, trees: list[Tree]) -> None:

@@ -1,0 +1,1 @@
+"""The Studio: the Viser web app over the training loop."""

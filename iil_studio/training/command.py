@@ -1,0 +1,146 @@
+"""``iil-studio train``: run Algorithm 2 headless, in a session folder, with a progress bar.
+
+A new ``--session NAME`` is created under ``--sessions-dir``; an existing one is resumed
+from its latest checkpoint (the stored config is used; ``--steps`` may extend it). Ctrl-C
+stops training after the current step and writes a checkpoint, so the session resumes
+where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import threading
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+from iil_studio.agent.algorithms import ALGORITHMS, METHODS
+from iil_studio.cli import positive_int
+
+__all__ = ["add_arguments", "run"]
+
+
+def add_train_options(p: argparse.ArgumentParser) -> None:
+    """Options shared by ``train`` and ``serve`` (what to train). Options left out take the
+    :class:`~iil_studio.training.loop.TrainConfig` default for a new session and the stored
+    value for a resumed one."""
+    from iil_studio.training.loop import TrainConfig
+
+    d = TrainConfig()
+    p.add_argument("--env", default=None, metavar="ENV", help=f"task id (default {d.env})")
+    p.add_argument("--method", default=None, choices=list(METHODS), help=f"method (default {d.method})")
+    p.add_argument("--steps", type=positive_int, default=None, metavar="N",
+                   help=f"environment steps of agent training (default {d.steps}; 1e6 style allowed)")
+    p.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default 0)")
+    p.add_argument("--algo", choices=list(ALGORITHMS), default=None, help="RL algorithm (default ppo)")
+    p.add_argument("--n-envs", type=positive_int, default=None, metavar="K", help="environments stepped together (default 1)")
+    p.add_argument("--refit-every", type=positive_int, default=None, metavar="H",
+                   help=f"epochs between refits of the expert cost and the tree (default {d.refit_every})")
+    p.add_argument("--discovery-seconds", type=float, default=None, metavar="S",
+                   help=f"budget of the first discovery (default {d.discovery_seconds:g})")
+    p.add_argument("--refit-seconds", type=float, default=None, metavar="S",
+                   help=f"budget of each refit's discovery (default {d.refit_seconds:g})")
+    p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical")
+    p.add_argument("--demonstrations", type=Path, default=None, metavar="NPZ",
+                   help="expert demonstrations (default: the bundled ones for the task)")
+    p.add_argument("--session", default=None, metavar="NAME", help="session name (new: created; existing: resumed)")
+    p.add_argument("--sessions-dir", type=Path, default=Path("sessions"), metavar="DIR",
+                   help="folder of sessions (default ./sessions)")
+
+
+def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
+    """The training settings given on the command line (only those given)."""
+    out: dict[str, Any] = {}
+    for name in ("env", "method", "steps", "seed", "algo", "n_envs", "refit_every", "discovery_seconds",
+                 "refit_seconds"):
+        v = getattr(args, name, None)
+        if v is not None:
+            out[name] = v
+    if getattr(args, "flat", False):
+        out["discovery_mode"] = "flat"
+    if getattr(args, "demonstrations", None) is not None:
+        out["demonstrations"] = str(args.demonstrations)
+    return out
+
+
+def open_or_create(args: argparse.Namespace, prefix: str) -> tuple[Any, Any]:
+    """The loop of ``args.session``: resumed if it exists, else created from the options."""
+    from iil_studio.training.loop import TrainConfig, TrainingError, TrainingLoop
+    from iil_studio.training.session import Session
+
+    given = config_from_args(args)
+    name = args.session or f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
+    if Session.exists(name, args.sessions_dir):
+        session = Session.open(name, args.sessions_dir)
+        stored = session.config
+        clash = {k: v for k, v in given.items() if k != "steps" and stored.get(k) != v}
+        if clash:
+            k = sorted(clash)[0]
+            raise TrainingError(f"session {name} was created with {k}={stored.get(k)!r}; "
+                                     f"--{k.replace('_', '-')} {clash[k]!r} would change it (leave it out to resume)")
+        return session, TrainingLoop.resume(session, given.get("steps"))
+    config = TrainConfig.from_dict({**TrainConfig().to_dict(), **given})
+    session = Session.create(name, config.to_dict(), args.sessions_dir)
+    return session, TrainingLoop(config, session)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``iil-studio train``."""
+    add_train_options(p)
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Train (or resume) a session until its step budget is spent or Ctrl-C."""
+    import torch
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from iil_studio.training.loop import Finished, Metrics, NewRewardVersion, StageChanged, Stop
+
+    torch.set_num_threads(1)
+    session, loop = open_or_create(args, "train")
+    console = Console(stderr=True)
+    console.print(f"session [bold]{session.folder}[/] · {loop.config.env} · {loop.method.label} · "
+                  f"{loop.config.steps} steps")
+    bar = Progress(TextColumn("{task.fields[stage]:<12}"), BarColumn(), MofNCompleteColumn(),
+                   TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, disable=args.quiet)
+    task = bar.add_task("train", total=loop.config.steps, completed=loop.step, stage="starting", info="")
+
+    def on_event(event: Any) -> None:
+        if isinstance(event, StageChanged):
+            bar.update(task, stage=event.stage, info=event.message[:60])
+        elif isinstance(event, Metrics):
+            v = event.values
+            ret = v.get("task_return")
+            info = f"v{v['reward_version']} return {ret:.1f}" if ret is not None else f"v{v['reward_version']}"
+            bar.update(task, completed=event.step, info=info)
+        elif isinstance(event, NewRewardVersion):
+            r = event.fit.get("R")
+            console.print(f"reward v{event.version} ({event.source}{f', R {r:.4f}' if r is not None else ''}): "
+                          f"{event.infix}")
+        elif isinstance(event, Finished):
+            bar.update(task, completed=event.step)
+
+    loop.subscribe(on_event)
+    # Ctrl-C asks the loop to stop at the next step, which writes a checkpoint.
+    stopping = threading.Event()
+
+    def interrupt(signum: int, frame: Any) -> None:
+        if stopping.is_set():
+            raise KeyboardInterrupt
+        stopping.set()
+        console.print("stopping after this step (Ctrl-C again to abort without a checkpoint)")
+        loop.send(Stop())
+
+    previous = signal.signal(signal.SIGINT, interrupt)
+    try:
+        with bar:
+            reason = loop.run()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    last = session.metrics()[-1] if session.metrics() else {}
+    console.print(f"{reason} at step {loop.step}; reward version {loop.version}; "
+                  f"last task return {last.get('task_return')}; session {session.folder}")
+    return 0

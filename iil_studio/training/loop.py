@@ -1,0 +1,865 @@
+"""Algorithm 2 as an object: the training loop that the command line and the Studio drive.
+
+The loop runs the paper's update rule::
+
+    fill the expert buffer with the demonstrations
+    fill the policy buffer by running the (initial) policy
+    repeat:
+        stage 1  train the discriminator on expert vs policy-buffer transitions
+                 and build the balanced dataset D = {(s, a, c = D(s, a))}
+        stage 2  discover a reward tree on D (after the first time: fine-tune the
+                 generators from the current tree, which may be a person's edit)
+        swap the new tree into the running environments as the next reward version
+        stage 3  train the agent for H epochs on r + beta * b, storing its transitions
+                 in the policy buffer
+
+An epoch is one rollout of the agent (1024 environment steps for the paper's PPO). The
+``ppo`` method skips stages 1 and 2; ``gail`` retrains the discriminator after every epoch
+and adds c to the reward (:class:`~iil_studio.agent.gail_reward.GailRewardWrapper`);
+``ppo-gp`` finds its tree by genetic programming instead of the generators.
+
+**Driving it.** :meth:`TrainingLoop.run` blocks until the step budget is spent or a
+:class:`Stop` arrives. Commands (:class:`SwapReward`, :class:`Pause`, :class:`Resume`,
+:class:`Stop`, :class:`Checkpoint`) may be sent from any thread with
+:meth:`TrainingLoop.send`; the loop takes them between two environment steps, so a swapped
+reward is in force from the next step. Events (:class:`StageChanged`, :class:`Metrics`,
+:class:`NewRewardVersion`, :class:`RolloutSnapshot`, :class:`CheckpointSaved`,
+:class:`CommandFailed`, :class:`Finished`) go to every function registered with
+:meth:`TrainingLoop.subscribe`, on the training thread; a subscriber that raises is
+reported once and dropped, so a dead client cannot stop training.
+
+**Sessions.** With a :class:`~iil_studio.training.session.Session` the loop stores every
+reward version, the metrics, rollout snapshots, checkpoints and a Rerun recording, and
+:meth:`TrainingLoop.resume` continues a stopped session from its latest checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from iil_studio.agent.algorithms import ALGORITHMS, METHODS, make_agent
+from iil_studio.agent.gail_reward import GailRewardWrapper
+from iil_studio.agent.symbolic_reward import DEFAULT_BETA, SymbolicRewardWrapper
+from iil_studio.demonstrations import bundled_demonstrations, load_demonstrations
+from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryError, Progress
+from iil_studio.discovery.training_signal import fit_metrics
+from iil_studio.expert_cost import DiscriminatorConfig, ExpertCost, PolicyBuffer, build_cost_dataset
+from iil_studio.rollouts import Rollout, RolloutRecorder
+from iil_studio.symbolic.edits import format_diff
+from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.evaluate import BatchEvaluator, evaluate
+from iil_studio.symbolic.explain import explanation_indices, explanation_paths
+from iil_studio.symbolic.files import validate_reward
+from iil_studio.symbolic.text import to_infix
+from iil_studio.symbolic.tree import InputSpace, Reward, as_tree, format_path
+from iil_studio.tasks import get_task, make_env
+from iil_studio.training.session import Session
+
+__all__ = [
+    "Checkpoint",
+    "CheckpointSaved",
+    "Command",
+    "CommandFailed",
+    "Event",
+    "Finished",
+    "Metrics",
+    "NewRewardVersion",
+    "Pause",
+    "Resume",
+    "RolloutSnapshot",
+    "Stage",
+    "StageChanged",
+    "Stop",
+    "SwapReward",
+    "TrainConfig",
+    "TrainingError",
+    "TrainingLoop",
+]
+
+Stage = Literal["starting", "expert cost", "discovery", "agent", "paused", "stopped", "finished"]
+
+
+class TrainingError(RewardError):
+    """A training run that cannot start or continue (bad config, missing data, bad session)."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What to train. Defaults are the paper's where it gives one.
+
+    :param env: task id (``iil_studio/HopperSparse-v0``, ``InvertedPendulum-v5``, …).
+    :param method: one of :data:`~iil_studio.agent.algorithms.METHODS`.
+    :param steps: environment steps of agent training in all.
+    :param seed: seeds the agent, the environments, the discriminator and the search.
+    :param algo: ``"ppo"``, ``"a2c"`` or ``"trpo"``.
+    :param n_envs: environments stepped together (``DummyVecEnv``).
+    :param beta: weight of the symbolic bonus (0.3).
+    :param refit_every: H, epochs between refits of stages 1 and 2 (50).
+    :param epoch_steps: environment steps that count as one epoch (one PPO rollout).
+    :param warmup_steps: steps of the initial policy that fill the policy buffer first.
+    :param discriminator_rounds: discriminator rounds before the first discovery.
+    :param refit_rounds: discriminator rounds at each refit (and, for ``gail``, per epoch).
+    :param discovery_seconds: wall-clock budget of the first discovery.
+    :param refit_seconds: budget of each fine-tuning discovery.
+    :param discovery_mode: ``"hierarchical"`` (Algorithm 1) or ``"flat"``.
+    :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
+    :param buffer_size: capacity of the policy buffer (10^6).
+    :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
+    :param snapshot_every: epochs between rollout snapshots (0: none).
+    :param checkpoint_every: epochs between checkpoints (0: only at the end).
+    :param n_steps: override of the algorithm's rollout length (tests use short ones).
+    :param batch_size: override of the minibatch size.
+    """
+
+    env: str = "iil_studio/HopperSparse-v0"
+    method: str = "iil-re"
+    steps: int = 100_000
+    seed: int = 0
+    algo: Literal["ppo", "a2c", "trpo"] = "ppo"
+    n_envs: int = 1
+    beta: float = DEFAULT_BETA
+    refit_every: int = 50
+    epoch_steps: int = 1024
+    warmup_steps: int = 4096
+    discriminator_rounds: int = 200
+    refit_rounds: int = 50
+    discovery_seconds: float = 30.0
+    refit_seconds: float = 10.0
+    discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
+    dataset_size: int = 10_000
+    buffer_size: int = 1_000_000
+    demonstrations: str | None = None
+    snapshot_every: int = 1
+    checkpoint_every: int = 10
+    n_steps: int | None = None
+    batch_size: int | None = None
+
+    def __post_init__(self) -> None:
+        get_task(self.env)
+        if self.method not in METHODS:
+            raise TrainingError(f"unknown method {self.method!r}; choose one of {', '.join(METHODS)}")
+        if self.algo not in ALGORITHMS:
+            raise TrainingError(f"unknown algorithm {self.algo!r}; choose one of {', '.join(ALGORITHMS)}")
+        for name in ("steps", "n_envs", "refit_every", "epoch_steps", "dataset_size", "buffer_size"):
+            if int(getattr(self, name)) < 1:
+                raise TrainingError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("warmup_steps", "discriminator_rounds", "refit_rounds", "snapshot_every", "checkpoint_every"):
+            if int(getattr(self, name)) < 0:
+                raise TrainingError(f"{name} must not be negative, got {getattr(self, name)}")
+        for name in ("discovery_seconds", "refit_seconds", "beta"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+                raise TrainingError(f"{name} must be a non-negative number, got {v!r}")
+        if self.discovery_mode not in ("hierarchical", "flat"):
+            raise TrainingError(f"discovery_mode must be 'hierarchical' or 'flat', got {self.discovery_mode!r}")
+        if METHODS[self.method].tree_source is not None or METHODS[self.method].gail_reward:
+            if self.warmup_steps < 1:
+                raise TrainingError(f"method {self.method} needs warmup_steps >= 1 to fill the policy buffer")
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-able dict (:meth:`from_dict` inverts it)."""
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
+        """A config from :meth:`to_dict`'s output; unknown keys are refused."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise TrainingError(f"unknown training setting(s): {', '.join(unknown)}")
+        return cls(**data)
+
+    @property
+    def uses_expert(self) -> bool:
+        """The method needs demonstrations and a discriminator."""
+        m = METHODS[self.method]
+        return m.tree_source is not None or m.gail_reward
+
+
+# -- events ------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class StageChanged:
+    """The loop entered ``stage``; ``progress`` in [0, 1] where known."""
+
+    stage: Stage
+    step: int
+    message: str = ""
+    progress: float | None = None
+
+
+@dataclass(frozen=True)
+class Metrics:
+    """Figures of the latest epoch (the keys of ``values`` are those of ``metrics.jsonl``)."""
+
+    step: int
+    values: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class NewRewardVersion:
+    """A reward version is in force from ``step`` on.
+
+    :param version: its number.
+    :param reward: the reward.
+    :param infix: its formula with the task's input names.
+    :param source: what made it (``discovery``, ``refit``, ``genetic_programming``, ``edit``, …).
+    :param parent: the version it replaced (0: none).
+    :param changes: what changed from the parent, one change a line.
+    :param fit: R, RMSE and disagreement on the current cost dataset (empty without one).
+    :param author: who made it (a person's name for edits).
+    :param metadata: everything stored with it.
+    """
+
+    version: int
+    step: int
+    reward: Reward
+    infix: str
+    source: str
+    parent: int
+    changes: str
+    fit: dict[str, float]
+    author: str = ""
+    metadata: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class RolloutSnapshot:
+    """A finished episode with the tree evaluated on it.
+
+    :param rollout: the episode.
+    :param bonus: (T,) the tree's value b at each step (``None`` without a tree).
+    :param channels: (C, T) explanation channels (nodes at depth ≤ 3) per step.
+    :param channel_paths: the C node paths of the channels (flattened tree).
+    :param path: the stored ``.npz`` (``None`` without a session).
+    """
+
+    rollout: Rollout
+    bonus: np.ndarray | None
+    channels: np.ndarray | None
+    channel_paths: tuple[str, ...]
+    path: Path | None
+
+
+@dataclass(frozen=True)
+class CheckpointSaved:
+    """A resumable checkpoint was written at ``step``."""
+
+    step: int
+    path: Path
+
+
+@dataclass(frozen=True)
+class CommandFailed:
+    """A command could not be carried out; nothing changed."""
+
+    command: str
+    message: str
+
+
+@dataclass(frozen=True)
+class Finished:
+    """The loop stopped: ``reason`` is ``"done"`` (the budget is spent) or ``"stopped"``."""
+
+    reason: str
+    step: int
+
+
+Event = StageChanged | Metrics | NewRewardVersion | RolloutSnapshot | CheckpointSaved | CommandFailed | Finished
+
+
+# -- commands ----------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SwapReward:
+    """Put ``reward`` in force as the next version.
+
+    :param reward: the new reward (checked against the task's inputs before anything changes).
+    :param source: what made it (``"edit"``, ``"undo"``, ``"file"``, …).
+    :param author: who.
+    :param note: free text stored with it.
+    :param edits: edit records (``EditRecord.to_dict()``) that produced it.
+    :param locked: constants the person locked (for refits), as ``"target:path"`` strings.
+    """
+
+    reward: Reward
+    source: str = "edit"
+    author: str = ""
+    note: str = ""
+    edits: tuple[dict[str, Any], ...] = ()
+    locked: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class Pause:
+    """Stop stepping until :class:`Resume` (or :class:`Stop`)."""
+
+
+@dataclass(frozen=True)
+class Resume:
+    """Continue after :class:`Pause`."""
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Stop after the current step; a checkpoint is written."""
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """Write a checkpoint now."""
+
+
+Command = SwapReward | Pause | Resume | Stop | Checkpoint
+
+
+class _Callback(BaseCallback):
+    """The SB3 hook of the loop: commands between steps, bookkeeping after each rollout."""
+
+    def __init__(self, loop: TrainingLoop) -> None:
+        super().__init__()
+        self.loop = loop
+
+    def _on_step(self) -> bool:
+        loop = self.loop
+        for info in self.locals.get("infos", ()):
+            ep = info.get("episode")
+            if ep is not None:
+                loop._episode_returns.append(float(ep["r"]))
+        return loop._between_steps()
+
+    def _on_rollout_end(self) -> None:
+        self.loop._after_rollout()
+
+
+class TrainingLoop:
+    """Algorithm 2 on one task with one method (see the module docstring).
+
+    :param config: what to train.
+    :param session: where to keep everything (``None``: nothing is written).
+    """
+
+    def __init__(self, config: TrainConfig, session: Session | None = None) -> None:
+        self.config = cfg = config
+        self.method = METHODS[cfg.method]
+        self.session = session
+        self.spec = get_task(cfg.env)
+        self.inputs: InputSpace = self.spec.inputs
+        self._subscribers: list[Callable[[Event], None]] = []
+        self._commands: queue.Queue[Command] = queue.Queue()
+        self._paused = False
+        self._stop = False
+        self.stage: Stage = "starting"
+        self.version = 0
+        self.reward: Reward | None = None
+        self.locked: tuple[str, ...] = ()
+        self.fit: dict[str, float] = {}
+        self.expert_cost: ExpertCost | None = None
+        self.dataset = None
+        self.discovery: Discovery | None = None
+        self._episode_returns: list[float] = []
+        self._epoch = 0
+        self._next_refit = 0
+        self._next_metrics = 0
+        self._next_snapshot = 0
+        self._next_checkpoint = 0
+        self._epoch_t0 = time.perf_counter()
+        self._epoch_step0 = 0
+        self._recording = None
+        self._build()
+
+    # -- construction ----------------------------------------------------------------------
+
+    def _make_env(self, i: int) -> Monitor:
+        cfg = self.config
+        rec = RolloutRecorder(make_env(cfg.env), cfg.env, keep_poses=i == 0)
+        self.recorders.append(rec)
+        top: Any = rec
+        if self.method.needs_tree:
+            top = SymbolicRewardWrapper(rec, None, **self.method.wrapper_kwargs(cfg.beta))
+            self.reward_wrappers.append(top)
+        elif self.method.gail_reward:
+            top = GailRewardWrapper(rec)
+            self.gail_wrappers.append(top)
+        return Monitor(top)
+
+    def _build(self) -> None:
+        cfg = self.config
+        self.recorders: list[RolloutRecorder] = []
+        self.reward_wrappers: list[SymbolicRewardWrapper] = []
+        self.gail_wrappers: list[GailRewardWrapper] = []
+        envs = [self._make_env(i) for i in range(cfg.n_envs)]
+        venv = DummyVecEnv([lambda e=e: e for e in envs])
+        overrides: dict[str, Any] = {}
+        if cfg.n_steps is not None:
+            overrides["n_steps"] = cfg.n_steps
+        if cfg.batch_size is not None:
+            overrides["batch_size"] = cfg.batch_size
+        layout = self.reward_wrappers[0].explanation_layout if self.reward_wrappers else None
+        self.model = make_agent(cfg.algo, venv, self.method.explanations, seed=cfg.seed, layout=layout, **overrides)
+        self.venv: VecNormalize = self.model.get_env()
+        self.mj_model = self.recorders[0].unwrapped.model
+        self.buffer: PolicyBuffer | None = None
+        if cfg.uses_expert:
+            path = Path(cfg.demonstrations) if cfg.demonstrations else bundled_demonstrations(cfg.env)
+            demos = load_demonstrations(path)
+            if demos.obs.shape[1] + demos.act.shape[1] != self.inputs.size:
+                raise TrainingError(f"demonstrations {path} have {demos.obs.shape[1]} + {demos.act.shape[1]} "
+                                    f"inputs, task {cfg.env} has {self.inputs.size}")
+            self.demonstrations = demos
+            self.expert_cost = ExpertCost(demos.obs, demos.act, DiscriminatorConfig(seed=cfg.seed), self.inputs)
+            self.buffer = PolicyBuffer(demos.obs.shape[1], demos.act.shape[1], cfg.buffer_size, seed=cfg.seed)
+
+    # -- events and commands ---------------------------------------------------------------
+
+    def subscribe(self, fn: Callable[[Event], None]) -> Callable[[], None]:
+        """Call ``fn(event)`` for every later event; returns a function that unsubscribes."""
+        self._subscribers.append(fn)
+        return lambda: self._subscribers.remove(fn) if fn in self._subscribers else None
+
+    def _emit(self, event: Event) -> None:
+        for fn in list(self._subscribers):
+            try:
+                fn(event)
+            except Exception as exc:  # noqa: BLE001 - a broken listener must not stop training
+                self._subscribers.remove(fn)
+                if self.session is not None:
+                    self.session.append_event("subscriber_failed", error=f"{type(exc).__name__}: {exc}")
+
+    def send(self, command: Command) -> None:
+        """Queue a command; thread-safe. It is carried out between two steps."""
+        if not isinstance(command, SwapReward | Pause | Resume | Stop | Checkpoint):
+            raise TrainingError(f"not a training command: {command!r}")
+        self._commands.put(command)
+
+    def pause(self) -> None:
+        """Send :class:`Pause`."""
+        self.send(Pause())
+
+    def resume_training(self) -> None:
+        """Send :class:`Resume`."""
+        self.send(Resume())
+
+    def stop(self) -> None:
+        """Send :class:`Stop`."""
+        self.send(Stop())
+
+    def swap_reward(self, reward: Reward, source: str = "edit", author: str = "", note: str = "",
+                    edits: tuple[dict[str, Any], ...] = (), locked: tuple[str, ...] = ()) -> None:
+        """Send :class:`SwapReward`."""
+        self.send(SwapReward(reward, source, author, note, tuple(edits), tuple(locked)))
+
+    @property
+    def step(self) -> int:
+        """Environment steps of agent training so far."""
+        return int(self.model.num_timesteps)
+
+    def _set_stage(self, stage: Stage, message: str = "", progress: float | None = None) -> None:
+        changed = stage != self.stage
+        self.stage = stage
+        self._emit(StageChanged(stage, self.step, message, progress))
+        if changed:
+            if self.session is not None:
+                self.session.append_event("stage", stage=stage, step=self.step, message=message)
+            if self._recording is not None:
+                self._recording.event(self.step, f"stage: {stage} {message}".strip())
+
+    def _handle(self, command: Command) -> None:
+        if isinstance(command, Stop):
+            self._stop = True
+        elif isinstance(command, Pause):
+            if not self._paused:
+                self._paused = True
+                self._resume_stage = self.stage
+                self._set_stage("paused", "paused by request")
+        elif isinstance(command, Resume):
+            if self._paused:
+                self._paused = False
+                self._set_stage(self._resume_stage, "resumed")
+        elif isinstance(command, Checkpoint):
+            self.save_checkpoint()
+        elif isinstance(command, SwapReward):
+            if not self.method.needs_tree:
+                self._emit(CommandFailed("swap_reward", f"method {self.method.name} trains without a reward tree"))
+                return
+            try:
+                reward = validate_reward(command.reward, self.inputs.size)
+            except RewardError as exc:
+                self._emit(CommandFailed("swap_reward", str(exc)))
+                return
+            self.locked = command.locked
+            self._install(reward, command.source, author=command.author, note=command.note,
+                          edits=[dict(e) for e in command.edits], locked=list(command.locked))
+        if self.session is not None and not isinstance(command, SwapReward):
+            self.session.append_event("command", command=type(command).__name__.lower(), step=self.step)
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                command = self._commands.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(command)
+
+    def _between_steps(self) -> bool:
+        """Carry out waiting commands; block while paused. False stops SB3's learn()."""
+        if not self._commands.empty():
+            self._drain_commands()
+        self._wait_while_paused()
+        return not self._stop
+
+    def _wait_while_paused(self) -> None:
+        while self._paused and not self._stop:
+            try:
+                self._handle(self._commands.get(timeout=0.1))
+            except queue.Empty:
+                pass
+
+    # -- rewards ---------------------------------------------------------------------------
+
+    def _fit_figures(self, reward: Reward) -> dict[str, float]:
+        if self.dataset is None:
+            return {}
+        m = fit_metrics(evaluate(reward, self.dataset.X), self.dataset.cost)
+        return {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement}
+
+    def _install(self, reward: Reward, source: str, *, author: str = "", **metadata: Any) -> None:
+        """Make ``reward`` the next version: store it, swap it into every environment, tell."""
+        parent, old = self.version, self.reward
+        version = self.version + 1
+        fit = self._fit_figures(reward)
+        changes = format_diff(old, reward, self.inputs) if old is not None else "first version"
+        meta = {"step": self.step, "parent": parent, "author": author, "fit": fit, "changes": changes, **metadata}
+        if self.session is not None:
+            self.session.save_reward_version(version, reward, self.inputs, source, **meta)
+        for w in self.reward_wrappers:
+            # Before the first tree the bonus was 0 and its statistics say so; start them over.
+            w.set_reward(reward, version, reset_statistics=old is None)
+        for r in self.recorders:
+            r.reward_version = version
+        self.version, self.reward, self.fit = version, reward, fit
+        infix = to_infix(as_tree(reward), self.inputs)
+        if self.session is not None:
+            self.session.append_event("reward_version", version=version, source=source, author=author,
+                                      step=self.step, changes=changes)
+        if self._recording is not None:
+            summary = " ".join(f"{k}={v:.4g}" for k, v in fit.items())
+            self._recording.reward_version(self.step, version, source, infix, as_tree(reward).prefix(), summary)
+        self._emit(NewRewardVersion(version, self.step, reward, infix, source, parent, changes, fit, author,
+                                    {"source": source, **meta}))
+
+    # -- stages 1 and 2 --------------------------------------------------------------------
+
+    def _collect_warmup(self) -> None:
+        """Run the initial policy for ``warmup_steps`` to fill the policy buffer."""
+        obs = self.venv.reset()
+        for _ in range(math.ceil(self.config.warmup_steps / self.config.n_envs)):
+            action, _ = self.model.predict(obs, deterministic=False)
+            obs, _, _, _ = self.venv.step(action)
+        self._drain_transitions()
+        for r in self.recorders:
+            r.drain_rollouts()
+        # SB3's learn() resets the environments itself; a fresh reset then is harmless.
+        self.model._last_obs = None
+
+    def _drain_transitions(self) -> None:
+        if self.buffer is None:
+            return
+        for r in self.recorders:
+            rows = r.drain_transitions()
+            if rows.size:
+                obs_dim = self.buffer.obs_dim
+                self.buffer.add(rows[:, :obs_dim], rows[:, obs_dim:])
+
+    def _train_discriminator(self, rounds: int) -> dict[str, float]:
+        assert self.expert_cost is not None and self.buffer is not None
+        stats = self.expert_cost.train(self.buffer, rounds) if rounds else []
+        if not stats:
+            return {}
+        last = stats[-1]
+        return {"discriminator_loss": last.loss, "discriminator_accuracy": last.accuracy,
+                "expert_cost_expert": last.expert_cost, "expert_cost_agent": last.agent_cost}
+
+    def _refit(self, first: bool) -> dict[str, float]:
+        """Stages 1 and 2, then the swap."""
+        cfg = self.config
+        assert self.expert_cost is not None and self.buffer is not None
+        self._set_stage("expert cost", "training the discriminator on expert and agent transitions")
+        figures = self._train_discriminator(cfg.discriminator_rounds if first else cfg.refit_rounds)
+        n = min(cfg.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
+        self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=cfg.seed + self.version)
+        budget = cfg.discovery_seconds if first else cfg.refit_seconds
+        if self.method.tree_source == "genetic_programming":
+            self._set_stage("discovery", "genetic programming (gplearn)", 0.0)
+            from iil_studio.discovery.genetic_programming import fit_genetic_program
+
+            result = fit_genetic_program(self.dataset, budget, seed=cfg.seed + self.version)
+            self._install(result.tree, "genetic_programming")
+            return figures
+        self._set_stage("discovery", "fitting the reward tree to the expert cost" if first
+                        else f"fine-tuning the generators from version {self.version}", 0.0)
+        dcfg = DiscoveryConfig(mode=cfg.discovery_mode, budget_seconds=budget, seed=cfg.seed + self.version)
+
+        def progress(p: Progress) -> bool:
+            self._emit(StageChanged("discovery", self.step, f"iteration {p.iteration}, best R {p.best_r:.4f}",
+                                    min(1.0, p.elapsed / budget) if budget > 0 else None))
+            if not self._commands.empty():
+                # Only a stop interrupts the search; other commands wait for the swap.
+                pending = []
+                while not self._commands.empty():
+                    c = self._commands.get_nowait()
+                    if isinstance(c, Stop):
+                        self._stop = True
+                    else:
+                        pending.append(c)
+                for c in pending:
+                    self._commands.put(c)
+            return not self._stop
+
+        search = self.discovery
+        if search is None:
+            search = Discovery(self.dataset, dcfg, warm_start=self.reward)
+        else:
+            try:
+                search.retarget(self.dataset, self.reward)
+            except DiscoveryError:
+                # An edit the generators cannot emit (a typed constant): start them on it.
+                search = Discovery(self.dataset, dcfg, warm_start=self.reward)
+        self.discovery = search
+        it0, t0 = search.iteration, search.elapsed
+        search.run(budget, None, progress)
+        best = search.best
+        self._install(best, "discovery" if first else "refit", iterations=search.iteration - it0,
+                      search_seconds=round(search.elapsed - t0, 2), locked=list(self.locked))
+        return figures
+
+    # -- stage 3 bookkeeping ---------------------------------------------------------------
+
+    def _after_rollout(self) -> None:
+        cfg = self.config
+        step = self.step
+        for r in self.recorders:
+            r.training_step = step
+        self._drain_transitions()
+        rollouts = self.recorders[0].drain_rollouts()
+        extra: dict[str, float] = {}
+        if step < self._next_metrics:
+            return
+        self._epoch += 1
+        self._next_metrics = step + cfg.epoch_steps
+        if self.method.gail_reward:
+            extra = self._train_discriminator(cfg.refit_rounds)
+            cost = self.expert_cost.step_cost()
+            for w in self.gail_wrappers:
+                w.set_cost(cost)
+        self._log_metrics(extra)
+        if rollouts and cfg.snapshot_every and self._epoch >= self._next_snapshot:
+            self._next_snapshot = self._epoch + cfg.snapshot_every
+            self._snapshot(rollouts[-1])
+        if cfg.checkpoint_every and self._epoch >= self._next_checkpoint:
+            self._next_checkpoint = self._epoch + cfg.checkpoint_every
+            self.save_checkpoint()
+        if self.method.needs_tree and self._epoch >= self._next_refit and step < cfg.steps:
+            self._next_refit = self._epoch + cfg.refit_every
+            self._refit(first=False)
+            self._set_stage("agent", f"training {self.method.label} with reward version {self.version}")
+        self._epoch_t0 = time.perf_counter()
+        self._epoch_step0 = self.step
+        # Commands sent by listeners of this epoch's events act before the next step.
+        self._drain_commands()
+        self._wait_while_paused()
+
+    def _log_metrics(self, extra: dict[str, float]) -> None:
+        step = self.step
+        elapsed = time.perf_counter() - self._epoch_t0
+        episodes = [r for rec in self.recorders for r in rec.episode_summaries()]
+        values: dict[str, Any] = {
+            "step": step, "epoch": self._epoch, "reward_version": self.version,
+            "fps": (step - self._epoch_step0) / elapsed if elapsed > 0 else None,
+            "episodes": sum(rec.episodes for rec in self.recorders),
+        }
+        if episodes:
+            values["task_return"] = float(np.mean([e[0] for e in episodes]))
+            values["dense_return"] = float(np.mean([e[1] for e in episodes]))
+            values["episode_length"] = float(np.mean([e[2] for e in episodes]))
+        if self._episode_returns:
+            values["augmented_return"] = float(np.mean(self._episode_returns))
+            self._episode_returns = []
+        values.update(self.fit)
+        if self.reward_wrappers:
+            values["bonus_std"] = self.reward_wrappers[0].bonus_std
+            values["guarded_rewards"] = sum(w.guarded_rewards for w in self.reward_wrappers)
+        values.update(extra)
+        if self.session is not None:
+            self.session.append_metrics(values)
+        if self._recording is not None:
+            self._recording.metrics(step, values)
+        self._emit(Metrics(step, values))
+
+    def node_values(self, rollout: Rollout) -> tuple[np.ndarray | None, np.ndarray | None, tuple[str, ...]]:
+        """The current tree on a rollout: b per step and the explanation channels (C, T)."""
+        if self.reward is None:
+            return None, None, ()
+        tree = as_tree(self.reward)
+        values = BatchEvaluator(rollout.X).node_values(tree)
+        idx = list(explanation_indices(tree))
+        names = tuple(format_path(p) for p in explanation_paths(tree))
+        return values[0].astype(np.float64), values[idx].astype(np.float64), names
+
+    def _snapshot(self, rollout: Rollout) -> None:
+        bonus, channels, names = self.node_values(rollout)
+        path = None
+        if self.session is not None:
+            path = rollout.save(self.session.rollout_folder / f"step-{rollout.step:09d}.npz")
+        if self._recording is not None:
+            self._recording.rollout(rollout, self.mj_model, bonus, channels, names)
+        self._emit(RolloutSnapshot(rollout, bonus, channels, names, path))
+
+    # -- checkpoints -----------------------------------------------------------------------
+
+    def save_checkpoint(self) -> Path | None:
+        """Write a resumable checkpoint into the session (nothing without one)."""
+        if self.session is None:
+            return None
+        s = self.session
+        tmp = s.new_checkpoint_folder()
+        self.model.save(tmp / "agent.zip")
+        self.venv.save(str(tmp / "vecnormalize.pkl"))
+        if self.expert_cost is not None:
+            torch.save(self.expert_cost.state_dict(), tmp / "expert_cost.pt")
+        if self.buffer is not None:
+            np.savez(tmp / "policy_buffer.npz", **self.buffer.state_dict())
+        if self.discovery is not None:
+            self.discovery.save_state(tmp / "discovery.pt")
+        state = {
+            "step": self.step, "epoch": self._epoch, "version": self.version, "next_refit": self._next_refit,
+            "next_metrics": self._next_metrics, "next_snapshot": self._next_snapshot,
+            "next_checkpoint": self._next_checkpoint, "locked": list(self.locked),
+            "bonus_statistics": [w.get_statistics() for w in self.reward_wrappers],
+            "episodes": [r.episodes for r in self.recorders],
+        }
+        (tmp / "state.json").write_text(json.dumps(state, indent=2))
+        path = s.commit_checkpoint(tmp)
+        s.update(step=self.step)
+        self._emit(CheckpointSaved(self.step, path))
+        return path
+
+    def _load_checkpoint(self) -> None:
+        assert self.session is not None
+        ck = self.session.checkpoint
+        try:
+            state = json.loads((ck / "state.json").read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise TrainingError(f"session {self.session.name}: checkpoint unreadable ({exc})") from None
+        inner = self.venv.venv
+        self.venv = VecNormalize.load(str(ck / "vecnormalize.pkl"), inner)
+        self.model = ALGORITHMS[self.config.algo].load(ck / "agent.zip", env=self.venv, device="cpu")
+        if self.expert_cost is not None and (ck / "expert_cost.pt").exists():
+            self.expert_cost.load_state_dict(torch.load(ck / "expert_cost.pt", weights_only=False))
+        if self.buffer is not None and (ck / "policy_buffer.npz").exists():
+            with np.load(ck / "policy_buffer.npz") as z:
+                self.buffer.load_state_dict({k: z[k] for k in z.files})
+        for w, stats in zip(self.reward_wrappers, state.get("bonus_statistics", [])):
+            w.set_statistics(stats)
+        self._epoch = int(state["epoch"])
+        self._next_refit = int(state["next_refit"])
+        self._next_metrics = int(state["next_metrics"])
+        self._next_snapshot = int(state["next_snapshot"])
+        self._next_checkpoint = int(state["next_checkpoint"])
+        self.locked = tuple(state.get("locked", ()))
+        latest = self.session.latest_reward()
+        if latest is not None:
+            # The stored versions are the truth: a version written after the checkpoint
+            # (an edit) is still the one in force.
+            self.version = latest.version
+            self.reward = latest.reward
+            for w in self.reward_wrappers:
+                w.set_reward(latest.reward, latest.version)
+            for r in self.recorders:
+                r.reward_version = latest.version
+            self.fit = dict(latest.metadata.get("fit") or {})
+        if self.expert_cost is not None and self.buffer is not None and len(self.buffer):
+            n = min(self.config.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
+            self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=self.config.seed + self.version)
+            if (ck / "discovery.pt").exists():
+                self.discovery = Discovery.load_state(ck / "discovery.pt", self.dataset)
+
+    # -- running ---------------------------------------------------------------------------
+
+    @classmethod
+    def resume(cls, session: Session, steps: int | None = None) -> TrainingLoop:
+        """A loop that continues ``session`` from its latest checkpoint.
+
+        :param session: a session written by an earlier run.
+        :param steps: a new total step budget (default: the stored one).
+        """
+        config = TrainConfig.from_dict(session.config)
+        if steps is not None and steps != config.steps:
+            config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
+            session.update(config=config.to_dict())
+        loop = cls(config, session)
+        if session.has_checkpoint():
+            loop._load_checkpoint()
+        return loop
+
+    def run(self) -> str:
+        """Train until the budget is spent (``"done"``) or a stop arrives (``"stopped"``)."""
+        from iil_studio.training.recording import SessionRecording
+
+        cfg = self.config
+        if self.session is not None:
+            self._recording = SessionRecording(self.session.new_recording_part(), self.session.recording_id)
+            self.session.update(status="running")
+        threads = torch.get_num_threads()
+        torch.set_num_threads(1)  # small MLPs: one thread is fastest and leaves a core to the rest
+        try:
+            self._drain_commands()
+            if self.step == 0 and self.version == 0 and not self._stop:
+                if cfg.uses_expert:
+                    self._set_stage("expert cost", f"running the initial policy for {cfg.warmup_steps} steps")
+                    self._collect_warmup()
+                    if self.method.gail_reward:
+                        self._train_discriminator(cfg.discriminator_rounds)
+                        cost = self.expert_cost.step_cost()
+                        for w in self.gail_wrappers:
+                            w.set_cost(cost)
+                    else:
+                        self._refit(first=True)
+                self._next_refit = cfg.refit_every
+            elif self.method.gail_reward and self.expert_cost is not None:
+                cost = self.expert_cost.step_cost()
+                for w in self.gail_wrappers:
+                    w.set_cost(cost)
+            remaining = cfg.steps - self.step
+            if remaining > 0 and not self._stop:
+                self._set_stage("agent", f"training {self.method.label}"
+                                + (f" with reward version {self.version}" if self.version else ""))
+                self._epoch_t0, self._epoch_step0 = time.perf_counter(), self.step
+                self.model.learn(remaining, callback=_Callback(self), reset_num_timesteps=False, progress_bar=False)
+            reason = "stopped" if self._stop else "done"
+            self.save_checkpoint()
+            self._set_stage("stopped" if self._stop else "finished")
+            if self.session is not None:
+                self.session.update(status=reason, step=self.step)
+            self._emit(Finished(reason, self.step))
+            return reason
+        finally:
+            torch.set_num_threads(threads)
+            if self._recording is not None:
+                self._recording.close()
+                self._recording = None

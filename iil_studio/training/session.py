@@ -1,0 +1,315 @@
+"""Session folders: everything one training run (and the people working on it) leaves on disk.
+
+A session is a folder ``sessions/NAME/``::
+
+    session.json            what ran: the training config, when, the Rerun recording id
+    rewards/v0001.reward.json   every reward version (reward files, with provenance metadata)
+    metrics.jsonl           one JSON object per epoch (step, returns, R, RMSE, ...)
+    events.jsonl            stages, commands and edits, one JSON object a line
+    rollouts/step-…npz      rollout snapshots (poses and tree inputs, :mod:`iil_studio.rollouts`)
+    checkpoints/latest/     the newest resumable checkpoint (agent, normaliser, discriminator,
+                            policy buffer, loop state)
+    recording/part-NNN.rrd  the Rerun recording, one part per process that ran the session;
+                            all parts share one recording id, so the viewer merges them
+
+Files are only ever added, or replaced atomically (the checkpoint folder is written beside
+the old one and swapped in), so a crash or Ctrl-C at any moment leaves the last complete
+state readable. Opening a folder that is not a session, or one written by a newer iIL
+Studio, is refused with a message naming the file.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shutil
+import uuid
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from iil_studio.symbolic.edits import utc_now
+from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.files import RewardFile, atomic_write, load_reward, save_reward
+from iil_studio.symbolic.tree import InputSpace, Reward
+
+__all__ = ["DEFAULT_ROOT", "SESSION_FORMAT", "RewardVersion", "Session", "SessionError"]
+
+#: ``"format"`` of ``session.json``.
+SESSION_FORMAT = "iil-studio/session"
+_SCHEMA_VERSION = 1
+#: Where sessions live unless told otherwise (relative to the working directory).
+DEFAULT_ROOT = Path("sessions")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+
+
+class SessionError(RewardError):
+    """A session folder that cannot be created, opened or written."""
+
+
+@dataclass(frozen=True)
+class RewardVersion:
+    """One stored reward version.
+
+    :param version: its number (from 1).
+    :param reward: the reward.
+    :param source: what made it: ``"discovery"``, ``"refit"``, ``"genetic_programming"``,
+        ``"edit"``, ``"undo"``, ``"redo"`` or ``"file"``.
+    :param metadata: everything else stored with it (author, created_at, step, metrics,
+        parent, edit records, note).
+    :param path: the reward file.
+    """
+
+    version: int
+    reward: Reward
+    source: str
+    metadata: dict[str, Any]
+    path: Path
+
+
+def _read_json(path: Path, what: str) -> Any:
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SessionError(f"{what} {path}: no such file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise SessionError(f"{what} {path}: unreadable ({exc})") from None
+
+
+class Session:
+    """A session folder. Make one with :meth:`create`, open one with :meth:`open`.
+
+    :param folder: the session's folder.
+    :param data: the contents of ``session.json``.
+    """
+
+    def __init__(self, folder: Path, data: dict[str, Any]) -> None:
+        self.folder = folder
+        self.data = data
+
+    # -- creating and opening --------------------------------------------------------------
+
+    @staticmethod
+    def check_name(name: str) -> str:
+        """Return ``name`` if it is a valid session name (letters, digits, ``.``, ``_``,
+        ``-``; at most 64; no path separators), else raise :class:`SessionError`."""
+        if not isinstance(name, str) or not _NAME.match(name):
+            raise SessionError(
+                f"session name {name!r} is not allowed: use up to 64 letters, digits, '.', '_' or '-', "
+                "starting with a letter or digit"
+            )
+        return name
+
+    @classmethod
+    def create(cls, name: str, config: Mapping[str, Any], root: str | Path = DEFAULT_ROOT) -> Session:
+        """Create ``root/name`` for a new run of ``config``; an existing folder is refused.
+
+        :param name: the session name.
+        :param config: the JSON-able training configuration.
+        :param root: the folder that holds sessions.
+        """
+        folder = Path(root) / cls.check_name(name)
+        if folder.exists():
+            raise SessionError(f"session {folder} already exists; resume it or choose another name")
+        data = {
+            "format": SESSION_FORMAT, "schema_version": _SCHEMA_VERSION, "name": name,
+            "created_at": utc_now(), "recording_id": str(uuid.uuid4()), "config": dict(config),
+            "status": "created", "step": 0,
+        }
+        try:
+            for sub in ("rewards", "rollouts", "checkpoints", "recording"):
+                (folder / sub).mkdir(parents=True, exist_ok=False)
+        except OSError as exc:
+            raise SessionError(f"session {folder}: cannot be created ({exc})") from None
+        session = cls(folder, data)
+        session._write()
+        return session
+
+    @classmethod
+    def open(cls, name_or_folder: str | Path, root: str | Path = DEFAULT_ROOT) -> Session:
+        """Open an existing session by name (under ``root``) or by folder path."""
+        candidate = Path(name_or_folder)
+        folder = candidate if (candidate / "session.json").exists() or len(candidate.parts) > 1 else Path(root) / candidate
+        if not folder.is_dir():
+            raise SessionError(f"no session at {folder}")
+        data = _read_json(folder / "session.json", "session file")
+        if not isinstance(data, dict) or data.get("format") != SESSION_FORMAT:
+            raise SessionError(f"{folder}: session.json is not an iIL Studio session file")
+        version = data.get("schema_version")
+        if not isinstance(version, int) or version > _SCHEMA_VERSION:
+            raise SessionError(f"{folder}: session schema version {version!r} is newer than this iIL Studio reads")
+        for key, kind in (("config", dict), ("recording_id", str), ("name", str)):
+            if not isinstance(data.get(key), kind):
+                raise SessionError(f"{folder}: session.json lacks a valid {key!r}")
+        return cls(folder, data)
+
+    @classmethod
+    def exists(cls, name: str, root: str | Path = DEFAULT_ROOT) -> bool:
+        """A session called ``name`` exists under ``root``."""
+        return (Path(root) / cls.check_name(name) / "session.json").is_file()
+
+    def _write(self) -> None:
+        text = json.dumps(self.data, indent=2, allow_nan=False) + "\n"
+        try:
+            atomic_write(self.folder / "session.json", text.encode())
+        except OSError as exc:
+            raise SessionError(f"session {self.folder}: cannot write session.json ({exc})") from None
+
+    # -- state -----------------------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        """The session's name."""
+        return str(self.data["name"])
+
+    @property
+    def config(self) -> dict[str, Any]:
+        """The training configuration it was created with (updated by :meth:`update`)."""
+        return dict(self.data["config"])
+
+    @property
+    def recording_id(self) -> str:
+        """The Rerun recording id all parts of the recording share."""
+        return str(self.data["recording_id"])
+
+    def update(self, **fields: Any) -> None:
+        """Set top-level fields of ``session.json`` (``status``, ``step``, ``config``) and write it."""
+        self.data.update(fields)
+        self.data["updated_at"] = utc_now()
+        self._write()
+
+    # -- reward versions -------------------------------------------------------------------
+
+    def _reward_path(self, version: int) -> Path:
+        return self.folder / "rewards" / f"v{version:04d}.reward.json"
+
+    def save_reward_version(self, version: int, reward: Reward, inputs: InputSpace, source: str,
+                            **metadata: Any) -> Path:
+        """Store reward ``version`` (refusing to overwrite an existing one).
+
+        :param version: its number.
+        :param reward: the reward.
+        :param inputs: the input names.
+        :param source: what made it (see :class:`RewardVersion`).
+        :param metadata: JSON-able provenance (author, step, metrics, parent, edits, note).
+        """
+        path = self._reward_path(version)
+        if path.exists():
+            raise SessionError(f"reward version {version} of session {self.name} already exists")
+        meta = {"version": version, "source": source, "created_at": utc_now(), **metadata}
+        save_reward(path, reward, inputs, meta)
+        return path
+
+    def reward_versions(self) -> list[RewardVersion]:
+        """Every stored version, oldest first (each file read strictly)."""
+        out = []
+        for path in sorted((self.folder / "rewards").glob("v*.reward.json")):
+            rf: RewardFile = load_reward(path)
+            meta = dict(rf.metadata)
+            out.append(RewardVersion(int(meta.get("version", 0)), rf.reward, str(meta.get("source", "")), meta, path))
+        return out
+
+    def latest_reward(self) -> RewardVersion | None:
+        """The newest stored version, or ``None`` before the first."""
+        versions = self.reward_versions()
+        return versions[-1] if versions else None
+
+    # -- logs ------------------------------------------------------------------------------
+
+    def _append(self, name: str, record: Mapping[str, Any]) -> None:
+        line = json.dumps(record, allow_nan=False, default=float) + "\n"
+        try:
+            with open(self.folder / name, "a", encoding="utf-8") as f:
+                f.write(line)
+        except OSError as exc:
+            raise SessionError(f"session {self.name}: cannot append to {name} ({exc})") from None
+
+    def append_metrics(self, record: Mapping[str, Any]) -> None:
+        """Append one epoch's figures to ``metrics.jsonl`` (non-finite values become null)."""
+        self._append("metrics.jsonl", _finite(record))
+
+    def append_event(self, kind: str, **fields: Any) -> None:
+        """Append an event (a stage, a command, an edit) with a timestamp to ``events.jsonl``."""
+        self._append("events.jsonl", _finite({"time": utc_now(), "kind": kind, **fields}))
+
+    def _read_lines(self, name: str) -> Iterator[dict[str, Any]]:
+        path = self.folder / name
+        if not path.exists():
+            return
+        with open(path, encoding="utf-8") as f:
+            for line in f:
+                # A process killed mid-write leaves at most one torn last line.
+                try:
+                    yield json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+
+    def metrics(self) -> list[dict[str, Any]]:
+        """Every row of ``metrics.jsonl``."""
+        return list(self._read_lines("metrics.jsonl"))
+
+    def events(self) -> list[dict[str, Any]]:
+        """Every row of ``events.jsonl``."""
+        return list(self._read_lines("events.jsonl"))
+
+    # -- rollouts, checkpoints, recording ----------------------------------------------------
+
+    @property
+    def rollout_folder(self) -> Path:
+        """Where rollout snapshots are kept."""
+        return self.folder / "rollouts"
+
+    def rollout_paths(self) -> list[Path]:
+        """Stored rollout snapshots, oldest first."""
+        return sorted(self.rollout_folder.glob("step-*.npz"))
+
+    @property
+    def checkpoint(self) -> Path:
+        """The folder of the newest complete checkpoint (it may not exist yet)."""
+        return self.folder / "checkpoints" / "latest"
+
+    def has_checkpoint(self) -> bool:
+        """A complete checkpoint exists."""
+        return (self.checkpoint / "state.json").is_file()
+
+    def new_checkpoint_folder(self) -> Path:
+        """An empty folder to write a checkpoint into, then :meth:`commit_checkpoint`."""
+        tmp = self.folder / "checkpoints" / ".incoming"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        return tmp
+
+    def commit_checkpoint(self, tmp: Path) -> Path:
+        """Make the folder from :meth:`new_checkpoint_folder` the latest checkpoint."""
+        old = self.folder / "checkpoints" / ".previous"
+        shutil.rmtree(old, ignore_errors=True)
+        if self.checkpoint.exists():
+            self.checkpoint.rename(old)
+        tmp.rename(self.checkpoint)
+        shutil.rmtree(old, ignore_errors=True)
+        return self.checkpoint
+
+    def recording_parts(self) -> list[Path]:
+        """The parts of the Rerun recording, oldest first."""
+        return sorted((self.folder / "recording").glob("part-*.rrd"))
+
+    def new_recording_part(self) -> Path:
+        """The path of the next part of the recording."""
+        parts = self.recording_parts()
+        n = int(parts[-1].stem.split("-")[1]) + 1 if parts else 1
+        return self.folder / "recording" / f"part-{n:03d}.rrd"
+
+
+def _finite(record: Mapping[str, Any]) -> dict[str, Any]:
+    """``record`` with non-finite floats as ``None``, so the line stays valid JSON."""
+    out: dict[str, Any] = {}
+    for k, v in record.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            out[k] = None
+        elif isinstance(v, Mapping):
+            out[k] = _finite(v)
+        else:
+            out[k] = v
+    return out

@@ -1,0 +1,293 @@
+"""The training loop (Algorithm 2), its sessions and its recording, with real short training."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from iil_studio.rollouts import Rollout, RolloutError, load_rollout
+from iil_studio.symbolic.errors import RewardError as RewardErrorLike
+from iil_studio.symbolic.text import parse
+from iil_studio.tasks import task_inputs
+from iil_studio.training import (
+    CommandFailed,
+    Finished,
+    Metrics,
+    NewRewardVersion,
+    Pause,
+    Resume,
+    RolloutSnapshot,
+    Session,
+    SessionError,
+    StageChanged,
+    Stop,
+    SwapReward,
+    TrainConfig,
+    TrainingError,
+    TrainingLoop,
+)
+
+PENDULUM = "InvertedPendulum-v5"
+FAST = dict(n_steps=256, batch_size=64, epoch_steps=256, warmup_steps=512, discovery_seconds=2.0,
+            refit_seconds=1.0, discriminator_rounds=10, refit_rounds=5, checkpoint_every=2)
+
+
+def fast_config(**kw) -> TrainConfig:
+    return TrainConfig(**{"env": PENDULUM, "method": "iil-re", "steps": 1024, "refit_every": 2, **FAST, **kw})
+
+
+class Log:
+    """Collects a loop's events."""
+
+    def __init__(self, loop: TrainingLoop) -> None:
+        self.events: list = []
+        loop.subscribe(self.events.append)
+
+    def of(self, kind) -> list:
+        return [e for e in self.events if isinstance(e, kind)]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One real iil-re run on InvertedPendulum with a session, shared by several tests."""
+    root = tmp_path_factory.mktemp("sessions")
+    cfg = fast_config()
+    session = Session.create("pendulum", cfg.to_dict(), root)
+    loop = TrainingLoop(cfg, session)
+    log = Log(loop)
+    reason = loop.run()
+    return loop, session, log, reason, root
+
+
+def test_run_goes_through_the_stages_and_finishes(trained):
+    loop, session, log, reason, _ = trained
+    assert reason == "done" and loop.step >= 1024
+    stages = [e.stage for e in log.of(StageChanged)]
+    for stage in ("expert cost", "discovery", "agent", "finished"):
+        assert stage in stages
+    assert stages.index("expert cost") < stages.index("discovery") < stages.index("agent")
+    assert log.of(Finished)[-1].reason == "done"
+
+
+def test_reward_versions_are_numbered_stored_and_refit(trained):
+    loop, session, log, _, _ = trained
+    versions = log.of(NewRewardVersion)
+    assert [v.version for v in versions] == list(range(1, len(versions) + 1))
+    assert versions[0].source == "discovery" and len(versions) >= 2 and versions[1].source == "refit"
+    assert 0 < versions[0].fit["R"] <= 1 and 0 <= versions[0].fit["disagreement"] <= 1
+    stored = session.reward_versions()
+    assert [v.version for v in stored] == [v.version for v in versions]
+    assert stored[-1].reward == versions[-1].reward
+    assert stored[1].metadata["parent"] == 1 and stored[1].metadata["changes"]
+
+
+def test_metrics_and_rollouts_know_their_reward_version(trained):
+    loop, session, log, _, _ = trained
+    rows = session.metrics()
+    assert len(rows) == len(log.of(Metrics)) >= 4
+    assert [r["step"] for r in rows] == sorted(r["step"] for r in rows)
+    for key in ("task_return", "augmented_return", "R", "RMSE", "disagreement", "fps", "reward_version"):
+        assert key in rows[-1], key
+    snaps = log.of(RolloutSnapshot)
+    assert snaps and snaps[-1].path is not None and snaps[-1].path.exists()
+    snap = snaps[-1]
+    assert snap.bonus.shape == (snap.rollout.length,)
+    assert snap.channels.shape[1] == snap.rollout.length and len(snap.channel_paths) == snap.channels.shape[0]
+    back = load_rollout(snap.path)
+    np.testing.assert_array_equal(back.qpos, snap.rollout.qpos)
+    assert back.reward_version.min() >= 1
+    # The version recorded with each step is one that was in force when the step ran.
+    assert set(np.unique(back.reward_version)) <= {v.version for v in log.of(NewRewardVersion)}
+
+
+def test_recording_is_readable_by_rerun(trained):
+    _, session, _, _, _ = trained
+    parts = session.recording_parts()
+    assert len(parts) == 1 and parts[0].stat().st_size > 1000
+    rerun = Path(sys.executable).with_name("rerun")
+    out = subprocess.run([str(rerun), "rrd", "stats", str(parts[0])], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert session.recording_id in out.stdout + out.stderr
+
+
+def test_resume_continues_where_it_stopped(trained, tmp_path):
+    _, session, _, _, root = trained
+    copy = tmp_path / "pendulum"
+    shutil.copytree(session.folder, copy)
+    resumed_session = Session.open(copy)
+    before = resumed_session.metrics()
+    loop = TrainingLoop.resume(resumed_session, steps=1536)
+    assert loop.step == before[-1]["step"]
+    assert loop.version == resumed_session.latest_reward().version
+    log = Log(loop)
+    assert loop.run() == "done"
+    after = resumed_session.metrics()
+    new = after[len(before):]
+    assert new and new[0]["step"] > before[-1]["step"] and loop.step >= 1536
+    assert len(resumed_session.recording_parts()) == 2
+    # Versions continue from the stored ones (no renumbering from 1).
+    assert all(v.version > before[-1]["reward_version"] for v in log.of(NewRewardVersion))
+
+
+def test_swap_mid_run_takes_effect_and_nonfinite_tree_is_guarded(tmp_path):
+    cfg = fast_config(method="iil-r", steps=1024, refit_every=100)
+    session = Session.create("swap", cfg.to_dict(), tmp_path)
+    loop = TrainingLoop(cfg, session)
+    inputs = task_inputs(PENDULUM)
+    # Overflows to inf in float64 after a few squarings: the evaluator must sanitise it.
+    exploding = parse("n2(n2(n2(n2(exp(mult_by_10(mult_by_10(abs(pole_angle) + 1.0)))))))", inputs)
+    log = Log(loop)
+    sent = []
+
+    def on(event):
+        if isinstance(event, Metrics) and not sent:
+            sent.append(event.step)
+            loop.send(SwapReward(exploding, author="tester", note="explodes"))
+
+    loop.subscribe(on)
+    loop.run()
+    versions = log.of(NewRewardVersion)
+    assert versions[-1].reward == exploding and versions[-1].author == "tester" and versions[-1].source == "edit"
+    swapped_at = versions[-1].step
+    assert swapped_at == sent[0]  # carried out before the next step
+    later = [m.values for m in log.of(Metrics) if m.step > swapped_at]
+    assert later and all(v["reward_version"] == versions[-1].version for v in later)
+    wrapper = loop.reward_wrappers[0]
+    assert wrapper.version == versions[-1].version
+    assert wrapper.nonfinite_values > 0  # the tree really produced non-finite values...
+    rewards = loop.model.rollout_buffer.rewards
+    assert np.all(np.isfinite(rewards))  # ...and the agent never saw one
+    stored = session.reward_versions()[-1]
+    assert stored.source == "edit" and stored.metadata["author"] == "tester" and stored.metadata["note"] == "explodes"
+
+
+def test_bad_swap_is_refused_and_changes_nothing(tmp_path):
+    cfg = fast_config(method="iil-r", steps=512, refit_every=100)
+    loop = TrainingLoop(cfg, Session.create("bad", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+
+    def on(event):
+        if isinstance(event, Metrics) and event.step == 256:
+            loop.send(SwapReward(parse("s0 + s40")))
+
+    loop.subscribe(on)
+    loop.run()
+    failed = log.of(CommandFailed)
+    assert failed and "s40" in failed[0].message
+    assert [v.version for v in log.of(NewRewardVersion)] == [1]
+    assert [v.version for v in loop.session.reward_versions()] == [1]
+
+
+def test_pause_resume_and_stop_from_another_thread(tmp_path):
+    cfg = fast_config(method="ppo", steps=100_000)
+    loop = TrainingLoop(cfg, Session.create("ctl", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    paused = threading.Event()
+
+    def on(event):
+        if isinstance(event, Metrics) and event.step == 256:
+            loop.send(Pause())
+        if isinstance(event, StageChanged) and event.stage == "paused":
+            paused.set()
+
+    loop.subscribe(on)
+    t = threading.Thread(target=loop.run)
+    t.start()
+    assert paused.wait(60)
+    step = loop.step
+    threading.Event().wait(0.5)
+    assert loop.step == step  # nothing moves while paused
+    loop.send(Resume())
+    loop.send(Stop())
+    t.join(60)
+    assert not t.is_alive()
+    assert log.of(Finished)[-1].reason == "stopped"
+    assert loop.session.has_checkpoint()
+    assert json.loads((loop.session.folder / "session.json").read_text())["status"] == "stopped"
+
+
+@pytest.mark.parametrize("method", ["gail", "ppo-gp"])
+def test_baselines_train(method, tmp_path):
+    cfg = fast_config(method=method, steps=512, refit_every=100)
+    loop = TrainingLoop(cfg, Session.create(method, cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    assert loop.run() == "done"
+    rows = loop.session.metrics()
+    assert rows and rows[-1]["step"] >= 512
+    if method == "gail":
+        assert "discriminator_accuracy" in rows[-1] and not log.of(NewRewardVersion)
+    else:
+        assert log.of(NewRewardVersion)[0].source == "genetic_programming"
+
+
+def test_config_errors_name_the_problem():
+    with pytest.raises(RewardErrorLike, match="unknown method"):
+        TrainConfig(env=PENDULUM, method="magic")
+    with pytest.raises(RewardErrorLike, match="unknown task"):
+        TrainConfig(env="Nope-v9")
+    with pytest.raises(RewardErrorLike, match="steps must be at least 1"):
+        TrainConfig(env=PENDULUM, steps=0)
+    with pytest.raises(TrainingError, match="unknown training setting"):
+        TrainConfig.from_dict({"env": PENDULUM, "colour": "red"})
+
+
+def test_session_folder_errors(tmp_path):
+    with pytest.raises(SessionError, match="not allowed"):
+        Session.create("../escape", {}, tmp_path)
+    Session.create("one", {}, tmp_path)
+    with pytest.raises(SessionError, match="already exists"):
+        Session.create("one", {}, tmp_path)
+    (tmp_path / "foreign").mkdir()
+    (tmp_path / "foreign" / "session.json").write_text('{"format": "other"}')
+    with pytest.raises(SessionError, match="not an iIL Studio session"):
+        Session.open("foreign", tmp_path)
+    (tmp_path / "broken").mkdir()
+    (tmp_path / "broken" / "session.json").write_text("{not json")
+    with pytest.raises(SessionError, match="unreadable"):
+        Session.open("broken", tmp_path)
+    with pytest.raises(SessionError, match="no session"):
+        Session.open("missing", tmp_path)
+
+
+def test_session_rejects_overwriting_a_reward_version(tmp_path):
+    s = Session.create("v", {}, tmp_path)
+    inputs = task_inputs(PENDULUM)
+    s.save_reward_version(1, parse("s0 + s1"), inputs, "file")
+    with pytest.raises(SessionError, match="already exists"):
+        s.save_reward_version(1, parse("s0 + s2"), inputs, "file")
+    assert s.reward_versions()[0].reward == parse("s0 + s1")
+
+
+def test_rollout_file_errors(tmp_path):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(RolloutError, match="not a readable"):
+        load_rollout(bad)
+    other = tmp_path / "other.npz"
+    np.savez(other, x=np.zeros(3))
+    with pytest.raises(RolloutError, match="not an iIL Studio rollout"):
+        load_rollout(other)
+    with pytest.raises(RolloutError, match="NaN"):
+        Rollout(PENDULUM, np.zeros((3, 2)), np.zeros((3, 2)), np.full((2, 5), np.nan), np.zeros(2), np.zeros(2),
+                np.zeros(2, dtype=int))
+
+
+def test_train_command_creates_and_resumes(tmp_path):
+    from iil_studio.cli import main
+
+    args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
+            "--sessions-dir", str(tmp_path), "--quiet"]
+    assert main(args) == 0
+    s = Session.open("cli", tmp_path)
+    assert s.data["status"] == "done" and s.has_checkpoint()
+    assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
+                 "--method", "iil-r"]) == 2  # would change the method
+    assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "3072", "--quiet"]) == 0
+    assert Session.open("cli", tmp_path).metrics()[-1]["step"] >= 3072
