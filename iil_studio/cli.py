@@ -23,6 +23,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "score": ("iil_studio.discovery.score", "print R, RMSE and disagreement of a reward tree on a dataset"),
     "expert": ("iil_studio.demonstrations.command", "train a PPO teacher on a task and record expert demonstrations"),
     "train": ("iil_studio.training.command", "run the imitation loop (Algorithm 2) headless in a session folder"),
+    "bench": ("iil_studio.training.bench", "run methods x tasks x seeds and write a Table-2-like table, curves and JSON"),
+    "replay": ("iil_studio.training.replay", "open a session's Rerun recording in the Rerun viewer"),
+    "serve": ("iil_studio.studio.command", "open the Studio: live training, the reward tree, rollouts and the editor"),
 }
 
 

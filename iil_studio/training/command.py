@@ -64,9 +64,12 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     return out
 
 
-def open_or_create(args: argparse.Namespace, prefix: str) -> tuple[Any, Any]:
-    """The loop of ``args.session``: resumed if it exists, else created from the options."""
-    from iil_studio.training.loop import TrainConfig, TrainingError, TrainingLoop
+def open_or_create_session(args: argparse.Namespace, prefix: str,
+                           defaults: dict[str, Any] | None = None) -> tuple[Any, bool]:
+    """The session ``args.session``: opened if it exists (options that would change its
+    config are refused), else created from the options over ``defaults`` over
+    :class:`~iil_studio.training.loop.TrainConfig`'s. Returns (session, resumed)."""
+    from iil_studio.training.loop import TrainConfig, TrainingError
     from iil_studio.training.session import Session
 
     given = config_from_args(args)
@@ -78,11 +81,18 @@ def open_or_create(args: argparse.Namespace, prefix: str) -> tuple[Any, Any]:
         if clash:
             k = sorted(clash)[0]
             raise TrainingError(f"session {name} was created with {k}={stored.get(k)!r}; "
-                                     f"--{k.replace('_', '-')} {clash[k]!r} would change it (leave it out to resume)")
-        return session, TrainingLoop.resume(session, given.get("steps"))
-    config = TrainConfig.from_dict({**TrainConfig().to_dict(), **given})
-    session = Session.create(name, config.to_dict(), args.sessions_dir)
-    return session, TrainingLoop(config, session)
+                                f"--{k.replace('_', '-')} {clash[k]!r} would change it (leave it out to resume)")
+        return session, True
+    config = TrainConfig.from_dict({**TrainConfig().to_dict(), **(defaults or {}), **given})
+    return Session.create(name, config.to_dict(), args.sessions_dir), False
+
+
+def open_or_create(args: argparse.Namespace, prefix: str) -> tuple[Any, Any]:
+    """The session of ``args.session`` and its loop: resumed if it exists, else created."""
+    from iil_studio.training.loop import TrainingLoop
+
+    session, _ = open_or_create_session(args, prefix)
+    return session, TrainingLoop.resume(session, getattr(args, "steps", None))
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

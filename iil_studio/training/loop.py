@@ -294,7 +294,7 @@ class SwapReward:
     :param author: who.
     :param note: free text stored with it.
     :param edits: edit records (``EditRecord.to_dict()``) that produced it.
-    :param locked: constants the person locked (for refits), as ``"target:path"`` strings.
+    :param locked: constants the person locked (refits keep them), as ``"target/path"`` keys (``"hi/root.1"``).
     """
 
     reward: Reward
@@ -367,7 +367,8 @@ class TrainingLoop:
         self.stage: Stage = "starting"
         self.version = 0
         self.reward: Reward | None = None
-        self.locked: tuple[str, ...] = ()
+        #: Constants a person locked, as (target, path): refits keep their values.
+        self.locks: list[tuple[str, str]] = []
         self.fit: dict[str, float] = {}
         self.expert_cost: ExpertCost | None = None
         self.dataset = None
@@ -502,11 +503,31 @@ class TrainingLoop:
             except RewardError as exc:
                 self._emit(CommandFailed("swap_reward", str(exc)))
                 return
-            self.locked = command.locked
+            try:
+                locks = self._parse_locks(reward, command.locked)
+            except RewardError as exc:
+                self._emit(CommandFailed("swap_reward", str(exc)))
+                return
+            self.locks = locks
             self._install(reward, command.source, author=command.author, note=command.note,
-                          edits=[dict(e) for e in command.edits], locked=list(command.locked))
+                          edits=[dict(e) for e in command.edits], locked=self.lock_keys())
         if self.session is not None and not isinstance(command, SwapReward):
             self.session.append_event("command", command=type(command).__name__.lower(), step=self.step)
+
+    @staticmethod
+    def _parse_locks(reward: Reward, keys: tuple[str, ...]) -> list[tuple[str, str]]:
+        """``"target/path"`` keys of constants of ``reward``, checked."""
+        from iil_studio.symbolic.edits import Target, get_tree
+        from iil_studio.symbolic.tree import Const, parse_path
+
+        out = []
+        for key in keys:
+            target, _, path = str(key).partition("/")
+            node = get_tree(reward, Target.parse(target)).subtree(parse_path(path))
+            if len(node) != 1 or not isinstance(node.tokens[0], Const):
+                raise RewardError(f"only constants can be locked; {key} is not a constant")
+            out.append((target, path))
+        return out
 
     def _drain_commands(self) -> None:
         while True:
@@ -562,6 +583,8 @@ class TrainingLoop:
             self._recording.reward_version(self.step, version, source, infix, as_tree(reward).prefix(), summary)
         self._emit(NewRewardVersion(version, self.step, reward, infix, source, parent, changes, fit, author,
                                     {"source": source, **meta}))
+        if self.stage == "agent":
+            self._set_stage("agent", f"training {self.method.label} with reward version {version} ({source})")
 
     # -- stages 1 and 2 --------------------------------------------------------------------
 
@@ -609,6 +632,8 @@ class TrainingLoop:
             from iil_studio.discovery.genetic_programming import fit_genetic_program
 
             result = fit_genetic_program(self.dataset, budget, seed=cfg.seed + self.version)
+            if self.session is not None:
+                self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + 1)
             self._install(result.tree, "genetic_programming")
             return figures
         self._set_stage("discovery", "fitting the reward tree to the expert cost" if first
@@ -644,9 +669,39 @@ class TrainingLoop:
         it0, t0 = search.iteration, search.elapsed
         search.run(budget, None, progress)
         best = search.best
+        note = ""
+        if self.locks and not first:
+            best, note = self._apply_locks(best)
+        if self.session is not None:
+            self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + 1)
         self._install(best, "discovery" if first else "refit", iterations=search.iteration - it0,
-                      search_seconds=round(search.elapsed - t0, 2), locked=list(self.locked))
+                      search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note)
         return figures
+
+    def lock_keys(self) -> list[str]:
+        """The locked constants as ``"target/path"`` keys."""
+        return [f"{t}/{p}" for t, p in self.locks]
+
+    def _apply_locks(self, found: Reward) -> tuple[Reward, str]:
+        """Keep the constants a person locked: set each locked node of the refit tree back
+        to the locked value. A refit that removed a locked node is not taken: the tree in
+        force stays (the note says so)."""
+        from iil_studio.symbolic.edits import get_tree, set_constant
+        from iil_studio.symbolic.tree import Const, parse_path
+
+        assert self.reward is not None
+        out = found
+        for target, path in self.locks:
+            want = get_tree(self.reward, target).subtree(parse_path(path))
+            try:
+                have = get_tree(out, target).subtree(parse_path(path))
+            except (RewardError, IndexError):
+                have = None
+            if have is None or len(have) != 1 or not isinstance(have.tokens[0], Const):
+                return self.reward, (f"the refit removed locked constant {target}/{path}; "
+                                     f"the edited tree stays in force")
+            out = set_constant(out, target, path, want.tokens[0].value, inputs=self.inputs).reward
+        return out, f"locked constants kept: {', '.join(self.lock_keys())}"
 
     # -- stage 3 bookkeeping ---------------------------------------------------------------
 
@@ -749,7 +804,7 @@ class TrainingLoop:
         state = {
             "step": self.step, "epoch": self._epoch, "version": self.version, "next_refit": self._next_refit,
             "next_metrics": self._next_metrics, "next_snapshot": self._next_snapshot,
-            "next_checkpoint": self._next_checkpoint, "locked": list(self.locked),
+            "next_checkpoint": self._next_checkpoint, "locks": [list(k) for k in self.locks],
             "bonus_statistics": [w.get_statistics() for w in self.reward_wrappers],
             "episodes": [r.episodes for r in self.recorders],
         }
@@ -781,23 +836,28 @@ class TrainingLoop:
         self._next_metrics = int(state["next_metrics"])
         self._next_snapshot = int(state["next_snapshot"])
         self._next_checkpoint = int(state["next_checkpoint"])
-        self.locked = tuple(state.get("locked", ()))
-        latest = self.session.latest_reward()
-        if latest is not None:
-            # The stored versions are the truth: a version written after the checkpoint
-            # (an edit) is still the one in force.
-            self.version = latest.version
-            self.reward = latest.reward
-            for w in self.reward_wrappers:
-                w.set_reward(latest.reward, latest.version)
-            for r in self.recorders:
-                r.reward_version = latest.version
-            self.fit = dict(latest.metadata.get("fit") or {})
+        self.locks = [(str(t), str(p)) for t, p in state.get("locks", [])]
+        self._adopt_latest_version()
         if self.expert_cost is not None and self.buffer is not None and len(self.buffer):
             n = min(self.config.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
             self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=self.config.seed + self.version)
             if (ck / "discovery.pt").exists():
                 self.discovery = Discovery.load_state(ck / "discovery.pt", self.dataset)
+
+    def _adopt_latest_version(self) -> None:
+        """Put the session's newest stored reward in force. The stored versions are the
+        truth: a version written after the checkpoint (an edit) is still the one in force."""
+        assert self.session is not None
+        latest = self.session.latest_reward()
+        if latest is None:
+            return
+        self.version = latest.version
+        self.reward = latest.reward
+        for w in self.reward_wrappers:
+            w.set_reward(latest.reward, latest.version)
+        for r in self.recorders:
+            r.reward_version = latest.version
+        self.fit = dict(latest.metadata.get("fit") or {})
 
     # -- running ---------------------------------------------------------------------------
 
@@ -815,6 +875,10 @@ class TrainingLoop:
         loop = cls(config, session)
         if session.has_checkpoint():
             loop._load_checkpoint()
+        else:
+            # Stopped before its first checkpoint: start over, numbering versions after the
+            # stored ones (the first discovery then starts from the newest of them).
+            loop._adopt_latest_version()
         return loop
 
     def run(self) -> str:
@@ -829,7 +893,7 @@ class TrainingLoop:
         torch.set_num_threads(1)  # small MLPs: one thread is fastest and leaves a core to the rest
         try:
             self._drain_commands()
-            if self.step == 0 and self.version == 0 and not self._stop:
+            if self.step == 0 and not self._stop:
                 if cfg.uses_expert:
                     self._set_stage("expert cost", f"running the initial policy for {cfg.warmup_steps} steps")
                     self._collect_warmup()

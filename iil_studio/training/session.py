@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from iil_studio.symbolic.edits import utc_now
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.files import RewardFile, atomic_write, load_reward, save_reward
@@ -253,6 +255,32 @@ class Session:
     def events(self) -> list[dict[str, Any]]:
         """Every row of ``events.jsonl``."""
         return list(self._read_lines("events.jsonl"))
+
+    # -- the cost dataset ---------------------------------------------------------------------
+
+    @property
+    def dataset_path(self) -> Path:
+        """Where the latest cost dataset D = {(s, a, c)} is kept (an ``.npz`` with ``X``, ``y``)."""
+        return self.folder / "cost_dataset.npz"
+
+    def save_cost_dataset(self, X: np.ndarray, cost: np.ndarray, version: int) -> Path:
+        """Replace the stored cost dataset (atomically); ``version`` is the reward version
+        that was fitted to it. ``iil-studio discover``/``score`` read the file as it is."""
+        tmp = self.dataset_path.with_name("cost_dataset.tmp.npz")
+        np.savez(tmp, X=np.asarray(X, dtype=np.float64), y=np.asarray(cost, dtype=np.float64),
+                 version=np.array(version))
+        tmp.replace(self.dataset_path)
+        return self.dataset_path
+
+    def load_cost_dataset(self) -> tuple[np.ndarray, np.ndarray, int] | None:
+        """``(X, cost, version)`` of the stored cost dataset, or ``None`` before the first."""
+        if not self.dataset_path.exists():
+            return None
+        try:
+            with np.load(self.dataset_path, allow_pickle=False) as z:
+                return z["X"], z["y"], int(z["version"])
+        except (OSError, ValueError, KeyError) as exc:
+            raise SessionError(f"{self.dataset_path}: unreadable cost dataset ({exc})") from None
 
     # -- rollouts, checkpoints, recording ----------------------------------------------------
 

@@ -1,0 +1,189 @@
+"""``iil-studio bench``: the methods of the paper's comparison on a grid of tasks and seeds.
+
+Every (task, method, seed) runs :class:`~iil_studio.training.loop.TrainingLoop` in its own
+session under ``OUT/sessions``, one after another (two cores do not run two PPO agents
+faster than one after the other). Then it writes, in ``OUT``:
+
+* ``table.md`` — the shape of the paper's Table 2: per task and method the final task return
+  (mean of each run's last 10 % of epochs), mean ± std over seeds, the steps each method
+  needs to reach the final return of ``ppo`` (mean over seeds; "—" if it never does), and
+  the learned tree's disagreement with the expert cost (share of |x − c| > 0.1);
+* ``curves-<task>.png`` — learning curves (task return against environment steps, mean over
+  seeds with a band of ± one std);
+* ``bench.json`` — all of it, with every run's metrics and timings.
+
+A finished run's session is reused when the grid is run again, so an interrupted grid
+continues where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from iil_studio.cli import positive_int
+
+__all__ = ["add_arguments", "run", "steps_to_reach", "summarise"]
+
+
+def _curve(rows: list[dict[str, Any]], key: str = "task_return") -> tuple[np.ndarray, np.ndarray]:
+    pts = [(r["step"], r[key]) for r in rows if r.get(key) is not None]
+    if not pts:
+        return np.zeros(0), np.zeros(0)
+    s, v = np.array(pts, dtype=float).T
+    return s, v
+
+
+def final_return(rows: list[dict[str, Any]]) -> float:
+    """Mean task return of the last 10 % of epochs (at least one)."""
+    _, v = _curve(rows)
+    if v.size == 0:
+        return math.nan
+    return float(v[-max(1, v.size // 10):].mean())
+
+
+def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = 3) -> float:
+    """The first step at which the task return, averaged over ``window`` epochs, reaches
+    ``target`` (``nan`` if it never does)."""
+    s, v = _curve(rows)
+    if v.size == 0 or not math.isfinite(target):
+        return math.nan
+    k = min(window, v.size)
+    smooth = np.convolve(v, np.ones(k) / k, mode="valid")
+    hit = np.nonzero(smooth >= target)[0]
+    return float(s[hit[0] + k - 1]) if hit.size else math.nan
+
+
+def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per task and method: final return mean/std, steps to ppo's final return, disagreement."""
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for env in sorted({r["env"] for r in runs}):
+        of_env = [r for r in runs if r["env"] == env]
+        ppo = [r["final_return"] for r in of_env if r["method"] == "ppo"]
+        target = float(np.mean(ppo)) if ppo else math.nan
+        out[env] = {}
+        for method in dict.fromkeys(r["method"] for r in of_env):
+            rs = [r for r in of_env if r["method"] == method]
+            finals = np.array([r["final_return"] for r in rs])
+            reach = np.array([steps_to_reach(r["metrics"], target) for r in rs])
+            dis = [r["disagreement"] for r in rs if r.get("disagreement") is not None]
+            out[env][method] = {
+                "final_mean": float(np.nanmean(finals)), "final_std": float(np.nanstd(finals)), "seeds": len(rs),
+                "steps_to_ppo_final": float(np.nanmean(reach)) if np.isfinite(reach).any() else None,
+                "reached_in": int(np.isfinite(reach).sum()),
+                "disagreement": float(np.mean(dis)) if dis else None,
+                "wall_seconds": float(sum(r["seconds"] for r in rs)),
+            }
+    return out
+
+
+def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
+    lines = ["| task | method | final return (mean ± std) | steps to PPO's final return | disagreement | seeds |",
+             "|---|---|---|---|---|---|"]
+    for env, methods in summary.items():
+        for method, s in methods.items():
+            reach = "—" if s["steps_to_ppo_final"] is None else f"{s['steps_to_ppo_final']:,.0f} ({s['reached_in']}/{s['seeds']})"
+            dis = "—" if s["disagreement"] is None else f"{s['disagreement']:.1%}"
+            lines.append(f"| {env} | {method} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {reach} | {dis} | {s['seeds']} |")
+    return "\n".join(lines) + "\n"
+
+
+def _plot(runs: list[dict[str, Any]], env: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for method in dict.fromkeys(r["method"] for r in runs if r["env"] == env):
+        curves = [_curve(r["metrics"]) for r in runs if r["env"] == env and r["method"] == method]
+        curves = [c for c in curves if c[0].size]
+        if not curves:
+            continue
+        grid = np.linspace(0, min(c[0][-1] for c in curves), 60)
+        ys = np.array([np.interp(grid, s, v) for s, v in curves])
+        m, sd = ys.mean(0), ys.std(0)
+        ax.plot(grid, m, label=method)
+        ax.fill_between(grid, m - sd, m + sd, alpha=0.2)
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("task return")
+    ax.set_title(env)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``iil-studio bench``."""
+    p.add_argument("--envs", default="iil_studio/HopperSparse-v0", help="comma-separated task ids")
+    p.add_argument("--methods", default="ppo,iil-r,iil-re", help="comma-separated methods")
+    p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
+    p.add_argument("--steps", type=positive_int, default=100_000, metavar="N", help="steps per run (default 1e5)")
+    p.add_argument("--refit-every", type=positive_int, default=50, metavar="H", help="epochs between refits (default 50)")
+    p.add_argument("--discovery-seconds", type=float, default=30.0, metavar="S", help="first discovery budget (default 30)")
+    p.add_argument("--refit-seconds", type=float, default=10.0, metavar="S", help="refit discovery budget (default 10)")
+    p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the grid, then write the table, the curves and the JSON."""
+    import torch
+    from rich.console import Console
+
+    from iil_studio.training.loop import TrainConfig, TrainingLoop
+    from iil_studio.training.session import Session
+
+    torch.set_num_threads(1)
+    console = Console(stderr=True)
+    envs = [e for e in args.envs.split(",") if e]
+    methods = [m for m in args.methods.split(",") if m]
+    try:
+        seeds = [int(s) for s in args.seeds.split(",") if s]
+    except ValueError:
+        from iil_studio.cli import UserError
+
+        raise UserError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, refit_every=args.refit_every,
+                           discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
+                           snapshot_every=0, checkpoint_every=0)
+               for e in envs for m in methods for s in seeds]  # validates every setting before any run
+    root = args.out / "sessions"
+    root.mkdir(parents=True, exist_ok=True)
+    runs = []
+    t_all = time.perf_counter()
+    for i, cfg in enumerate(configs, 1):
+        name = f"{cfg.env.split('/')[-1]}-{cfg.method}-s{cfg.seed}-{cfg.steps}"
+        console.print(f"[{i}/{len(configs)}] {cfg.env} {cfg.method} seed {cfg.seed}")
+        t0 = time.perf_counter()
+        if Session.exists(name, root) and Session.open(name, root).data.get("status") == "done":
+            session = Session.open(name, root)
+            seconds = float(session.data.get("bench_seconds", 0.0))
+        else:
+            session = Session.open(name, root) if Session.exists(name, root) else Session.create(name, cfg.to_dict(), root)
+            TrainingLoop.resume(session).run()
+            seconds = time.perf_counter() - t0
+            session.update(bench_seconds=seconds)
+        rows = session.metrics()
+        last_fit = [r for r in rows if r.get("disagreement") is not None]
+        runs.append({"env": cfg.env, "method": cfg.method, "seed": cfg.seed, "metrics": rows, "seconds": seconds,
+                     "final_return": final_return(rows),
+                     "disagreement": last_fit[-1]["disagreement"] if last_fit else None,
+                     "session": str(session.folder)})
+        console.print(f"    final return {runs[-1]['final_return']:.1f} in {seconds:.0f} s")
+    summary = summarise(runs)
+    (args.out / "table.md").write_text(_table(summary))
+    for env in envs:
+        _plot(runs, env, args.out / f"curves-{env.split('/')[-1]}.png")
+    (args.out / "bench.json").write_text(json.dumps(
+        {"steps": args.steps, "envs": envs, "methods": methods, "seeds": seeds, "summary": summary,
+         "seconds": time.perf_counter() - t_all, "runs": runs}, indent=1, default=float))
+    print(_table(summary))
+    print(f"wrote {args.out / 'table.md'}, {args.out / 'bench.json'} and the curves in {args.out}")
+    return 0

@@ -1,0 +1,59 @@
+"""``iil-studio replay SESSION``: open a session's Rerun recording in the Rerun viewer.
+
+The recording's parts (one per process that ran the session, all under one recording id)
+are handed to the ``rerun`` viewer that ships with rerun-sdk, which merges them. On a
+machine without a display, ``--web`` serves the web viewer instead, and ``--check`` only
+reads each part back (``rerun rrd stats``) and prints what it holds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+__all__ = ["add_arguments", "rerun_executable", "run"]
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` command of this environment (beside the Python running us, else on PATH)."""
+    beside = Path(sys.executable).with_name("rerun")
+    found = str(beside) if beside.exists() else shutil.which("rerun")
+    if not found:
+        from iil_studio.training.session import SessionError
+
+        raise SessionError("the rerun viewer is not installed (it comes with rerun-sdk)")
+    return found
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """Arguments of ``iil-studio replay``."""
+    p.add_argument("session", metavar="SESSION", help="session name (under --sessions-dir) or folder")
+    p.add_argument("--sessions-dir", type=Path, default=Path("sessions"), metavar="DIR",
+                   help="folder of sessions (default ./sessions)")
+    p.add_argument("--web", action="store_true", help="serve the web viewer instead of opening a window")
+    p.add_argument("--check", action="store_true", help="only read the recording back and print its statistics")
+
+
+def run(args: argparse.Namespace) -> int:
+    """Open (or check) the recording."""
+    from iil_studio.training.session import Session, SessionError
+
+    session = Session.open(args.session, args.sessions_dir)
+    parts = session.recording_parts()
+    if not parts:
+        raise SessionError(f"session {session.name} has no recording yet")
+    exe = rerun_executable()
+    if args.check:
+        for part in parts:
+            out = subprocess.run([exe, "rrd", "stats", str(part)], capture_output=True, text=True)
+            if out.returncode != 0:
+                raise SessionError(f"{part}: rerun cannot read it: {out.stderr.strip().splitlines()[-1:]}")
+            print(f"{part}: readable, {part.stat().st_size} bytes")
+        print(f"recording id {session.recording_id}, {len(parts)} part(s)")
+        return 0
+    command = [exe, *(["--serve-web"] if args.web else []), *map(str, parts)]
+    print(" ".join(command), flush=True)
+    return subprocess.call(command)
