@@ -15,7 +15,8 @@ responsive. The two processes share nothing but two ``multiprocessing.Queue`` ob
 
 The training process ignores SIGINT: Ctrl-C in the terminal reaches the Studio, which sends
 ``Stop``, so the loop finishes its step and writes a checkpoint before it exits — the session
-stays resumable. Everything durable goes through the session folder, not the channel: a
+stays resumable. A SIGTERM that reaches the training process itself (sent to the process
+group) is turned into the same ``Stop``. Everything durable goes through the session folder, not the channel: a
 Studio that restarts reads the history from disk.
 """
 
@@ -59,6 +60,8 @@ def _worker(session_folder: str, steps: int | None, commands: Any, events: Any) 
 
         loop = TrainingLoop.resume(Session.open(session_folder), steps)
         loop.subscribe(events.put)
+        # A SIGTERM to the whole process group (a service manager, `timeout`) stops cleanly too.
+        signal.signal(signal.SIGTERM, lambda *_: loop.send(Stop()))
 
         def read_commands() -> None:
             while True:
