@@ -581,6 +581,10 @@ class TrainingLoop:
         if self._recording is not None:
             summary = " ".join(f"{k}={v:.4g}" for k, v in fit.items())
             self._recording.reward_version(self.step, version, source, infix, as_tree(reward).prefix(), summary)
+            for record in metadata.get("edits") or ():
+                self._recording.event(self.step, f"edit by {record.get('author') or author or '?'}: {record.get('kind')} "
+                                      f"{record.get('target')} {record.get('path')}: {record.get('before')} → "
+                                      f"{record.get('after')}")
         self._emit(NewRewardVersion(version, self.step, reward, infix, source, parent, changes, fit, author,
                                     {"source": source, **meta}))
         if self.stage == "agent":
