@@ -154,8 +154,9 @@ def test_bundled_inverted_pendulum_is_an_expert():
 
 
 def test_no_bundled_demonstrations_is_a_clear_error():
-    with pytest.raises(DemonstrationError, match="no demonstrations ship for Hopper-v5.*iil-studio expert --env Hopper-v5"):
-        bundled_demonstrations("iil_studio/HopperSparse-v0")
+    with pytest.raises(DemonstrationError, match="no demonstrations ship for Ant-v5.*iil-studio expert --env Ant-v5"):
+        bundled_demonstrations("iil_studio/AntSparse-v0")
+    assert bundled_demonstrations("iil_studio/HopperSparse-v0").name == "Hopper-v5.npz"
     with pytest.raises(RewardError, match="unknown task"):
         bundled_demonstrations("Pong-v5")
 

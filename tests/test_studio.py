@@ -81,13 +81,9 @@ def _open(browser, url):
     page = browser.new_page(viewport={"width": 1500, "height": 950})
     page.goto(url)
     page.wait_for_selector("[data-testid=status]", timeout=60_000)
-    # viser warns about software WebGL (headless chromium has no GPU); close the notice so
+    # viser warns about software WebGL (headless chromium has no GPU); hide the notice so
     # screenshots show the page.
-    try:
-        page.get_by_text("Software WebGL rendering detected").wait_for(timeout=5_000)
-        page.locator(".mantine-Notification-closeButton, button.mantine-CloseButton-root").first.click()
-    except Exception:  # noqa: BLE001 - the notice is optional
-        pass
+    page.add_style_tag(content="[class*=mantine-Notifications-root]{display:none !important}")
     return page
 
 
