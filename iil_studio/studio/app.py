@@ -62,6 +62,7 @@ from iil_studio.training.session import Session
 __all__ = ["Studio", "VersionInfo"]
 
 _STAGES = ("expert cost", "discovery", "agent")
+_LATEST = "latest (follows training)"
 _CURVES = (("task_return", "task return"), ("augmented_return", "augmented return"))
 _FITS = (("R", "R"), ("RMSE", "RMSE"), ("disagreement", "disagreement"))
 
@@ -163,6 +164,8 @@ class Studio:
         self.applied_at: dict[int, float] = {}
         self.listeners: list[Callable[[Any], None]] = []
         self._entries: list[NodeEntry] = []
+        self._redraw = threading.Event()
+        self._running = False
 
         self.server = viser.ViserServer(host=host, port=port, label="iIL Studio", verbose=False)
         self.server.gui.configure_theme(control_layout="fixed", control_width="large", show_share_button=False,
@@ -176,6 +179,7 @@ class Studio:
                 pass
         self._refresh_all()
         self._running = True
+        threading.Thread(target=self._redraw_loop, daemon=True, name="iil-studio-redraw").start()
         self._pump = threading.Thread(target=self._pump_events, daemon=True, name="iil-studio-events")
         self._pump.start()
 
@@ -229,6 +233,9 @@ class Studio:
         with tabs.add_tab("Rollout", viser.Icon.PLAYER_PLAY):
             from iil_studio.studio.rollout_view import RolloutPlayer
 
+            self.h_episode = gui.add_dropdown("Episode", [_LATEST], initial_value=_LATEST,
+                                              hint="follow the latest snapshot, or replay a stored one")
+            self.h_episode.on_update(lambda _: self._on_episode())
             self.player = RolloutPlayer(self.server, self.mj_model, dt=self.dt, gui=gui, on_frame=self._on_frame)
             self.h_branches = gui.add_plotly(_figure("Branch contributions to b"), aspect=1.4)
         with tabs.add_tab("Edit", viser.Icon.PENCIL):
@@ -345,7 +352,30 @@ class Studio:
         self.pending, self.pending_records = None, []
         self._refresh_all()
 
-    def _show_rollout(self, rollout: Rollout) -> None:
+    def _episode_options(self) -> None:
+        names = [p.stem for p in self.session.rollout_paths()[-200:]]
+        self.h_episode.options = [_LATEST, *reversed(names)]
+
+    def _on_episode(self) -> None:
+        with self.lock:
+            choice = self.h_episode.value
+            if choice == _LATEST:
+                paths = self.session.rollout_paths()
+            else:
+                paths = [self.session.rollout_folder / f"{choice}.npz"]
+            if not paths or not paths[-1].exists():
+                return
+            try:
+                rollout = load_rollout(paths[-1])
+            except RewardError as exc:
+                self.h_error.content = error_html(str(exc))
+                return
+            self._show_rollout(rollout, chosen=True)
+
+    def _show_rollout(self, rollout: Rollout, chosen: bool = False) -> None:
+        self._episode_options()
+        if not chosen and self.h_episode.value != _LATEST:
+            return  # a person is replaying a chosen episode: new snapshots only join the list
         self.rollout = rollout
         self.player.load(rollout)
         self._refresh_rollout()
@@ -431,6 +461,25 @@ class Studio:
             return None
 
     def _refresh_tree(self) -> None:
+        """Ask for the drawing (and the branch chart) to be redrawn. Drawing runs on its own
+        thread and coalesces requests: a scrubbed or playing rollout asks 60 times a second,
+        and a click's direct answer (the node's details) must not wait behind a drawing."""
+        self._redraw.set()
+
+    def _redraw_loop(self) -> None:
+        while self._running:
+            if not self._redraw.wait(0.5):
+                continue
+            self._redraw.clear()
+            try:
+                with self.lock:
+                    self._draw_tree()
+                    self._draw_branches()
+            except Exception as exc:  # noqa: BLE001 - a failed drawing must not stop later ones
+                self.failures.append(f"redraw: {type(exc).__name__}: {exc}")
+            time.sleep(1 / 30)
+
+    def _draw_tree(self) -> None:
         reward = self.pending if self.pending is not None else self.reward
         if reward is None:
             self.h_tree.content = "<p>No reward tree yet: the first appears when discovery ends.</p>"
@@ -504,6 +553,9 @@ class Studio:
         self._refresh_branches()
 
     def _refresh_branches(self) -> None:
+        self._redraw.set()
+
+    def _draw_branches(self) -> None:
         if self.rollout is None or self.reward is None:
             return
         from iil_studio.studio.rollout_view import branch_contributions
