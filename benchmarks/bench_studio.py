@@ -8,9 +8,9 @@ training loop running ("load") and paused ("idle"):
   right after swapping the tree into its environments, so this is an upper bound of the
   time until the next step uses it.
 * **round trip** — in headless Debian chromium (Playwright): choose a node in the editor's
-  list and wait until the page shows that node's details; the browser sends the choice
-  over the websocket, the server's callback redraws the tree and the details, and the
-  page updates.
+  list; timed inside the page from the pointer going down on the option until the DOM shows
+  that node's details (the choice goes over the websocket, the server's callback answers,
+  the page updates).
 
 Prints median and p95 of each and writes them with ``--json PATH``. Targets: apply ≤ 1 s,
 round trip p95 ≤ 200 ms under load.
@@ -77,6 +77,17 @@ def measure_apply(studio: Studio, n: int) -> list[float]:
     return out
 
 
+_WATCH = """p => {
+  window.__rt0 = null; window.__rt1 = null;
+  document.addEventListener('pointerdown', () => { window.__rt0 = performance.now(); }, {capture: true, once: true});
+  const shown = () => [...document.querySelectorAll('code')].some(c => c.innerText.trim().endsWith(p));
+  const obs = new MutationObserver(() => {
+    if (window.__rt0 !== null && shown()) { window.__rt1 = performance.now(); obs.disconnect(); }
+  });
+  obs.observe(document.body, {subtree: true, childList: true, characterData: true});
+}"""
+
+
 def measure_round_trips(url: str, n: int) -> list[float]:
     """``n`` node selections in the browser; seconds until the page shows the node."""
     from playwright.sync_api import sync_playwright
@@ -95,12 +106,12 @@ def measure_round_trips(url: str, n: int) -> list[float]:
             k = options.count()
             option = options.nth((i % (k - 1)) + 1 if k > 1 else 0)
             path = option.inner_text().split("(")[-1].rstrip(")").strip()
-            t0 = time.perf_counter()
+            # Timed inside the page: from the pointer going down on the option to the DOM
+            # showing the server's answer, so Playwright's own overhead is not counted.
+            page.evaluate(_WATCH, path)
             option.click()
-            page.wait_for_function(
-                "p => [...document.querySelectorAll('code')].some(c => c.innerText.trim().endsWith(p))",
-                arg=path, timeout=10_000, polling="raf")
-            out.append(time.perf_counter() - t0)
+            page.wait_for_function("window.__rt1 !== null", timeout=10_000)
+            out.append(page.evaluate("(window.__rt1 - window.__rt0) / 1000"))
             time.sleep(0.1)
         b.close()
     return out

@@ -165,6 +165,8 @@ class Studio:
         self.listeners: list[Callable[[Any], None]] = []
         self._entries: list[NodeEntry] = []
         self._redraw = threading.Event()
+        self._dirty: set[str] = set()
+        self._dirty_lock = threading.Lock()
         self._running = False
 
         self.server = viser.ViserServer(host=host, port=port, label="iIL Studio", verbose=False)
@@ -423,7 +425,10 @@ class Studio:
         self.h_resume.visible = paused and not self.finished
 
     def _refresh_charts(self) -> None:
-        rows = self.metrics
+        self._mark("charts")
+
+    def _draw_charts(self) -> None:
+        rows = list(self.metrics)
         steps = [r.get("step", 0) for r in rows]
         fig = _figure("Returns")
         for key, name in _CURVES:
@@ -461,22 +466,33 @@ class Studio:
             return None
 
     def _refresh_tree(self) -> None:
-        """Ask for the drawing (and the branch chart) to be redrawn. Drawing runs on its own
-        thread and coalesces requests: a scrubbed or playing rollout asks 60 times a second,
-        and a click's direct answer (the node's details) must not wait behind a drawing."""
+        self._mark("tree")
+
+    def _mark(self, *parts: str) -> None:
+        """Ask for parts of the page to be redrawn. Drawing (SVG, plotly figures, LaTeX) runs
+        on its own thread, without the state lock, and coalesces requests: a playing
+        rollout asks 60 times a second, and a click's direct answer (the node's details)
+        must not wait behind a drawing or an event from training."""
+        with self._dirty_lock:
+            self._dirty.update(parts)
         self._redraw.set()
 
     def _redraw_loop(self) -> None:
+        draw = {"tree": self._draw_tree, "branches": self._draw_branches, "charts": self._draw_charts,
+                "formula": self._draw_formula, "explain": self._draw_explain}
         while self._running:
             if not self._redraw.wait(0.5):
                 continue
             self._redraw.clear()
-            try:
-                with self.lock:
-                    self._draw_tree()
-                    self._draw_branches()
-            except Exception as exc:  # noqa: BLE001 - a failed drawing must not stop later ones
-                self.failures.append(f"redraw: {type(exc).__name__}: {exc}")
+            with self._dirty_lock:
+                parts, self._dirty = self._dirty, set()
+            for name in ("tree", "branches", "formula", "charts", "explain"):
+                if name not in parts:
+                    continue
+                try:
+                    draw[name]()
+                except Exception as exc:  # noqa: BLE001 - a failed drawing must not stop later ones
+                    self.failures.append(f"redraw {name}: {type(exc).__name__}: {exc}")
             time.sleep(1 / 30)
 
     def _draw_tree(self) -> None:
@@ -495,6 +511,9 @@ class Studio:
                                f'border:1px solid #eee">{svg}</div>')
 
     def _refresh_formula(self) -> None:
+        self._mark("formula")
+
+    def _draw_formula(self) -> None:
         reward = self.reward
         if reward is None:
             self.h_formula.content = ""
@@ -539,6 +558,9 @@ class Studio:
         self._on_select()
 
     def _refresh_explain(self) -> None:
+        self._mark("explain")
+
+    def _draw_explain(self) -> None:
         reward = self.reward
         if reward is None or self.dataset is None:
             return
@@ -553,7 +575,7 @@ class Studio:
         self._refresh_branches()
 
     def _refresh_branches(self) -> None:
-        self._redraw.set()
+        self._mark("branches")
 
     def _draw_branches(self) -> None:
         if self.rollout is None or self.reward is None:
