@@ -46,7 +46,26 @@ class ProcessExited:
     detail: str = ""
 
 
-def _worker(session_folder: str, steps: int | None, commands: Any, events: Any) -> None:
+def _wait_for_kernels(marker: str, limit: float = 60.0) -> Any:
+    """A loop listener that holds the first search until the evaluator's kernels are
+    compiled (by :func:`~iil_studio.symbolic.evaluate.warm_up` in another process): compiling
+    them here as well would cost the same 20 s again."""
+    done = {"waited": False}
+
+    def listen(event: Any) -> None:
+        from iil_studio.training.loop import StageChanged
+
+        if done["waited"] or not isinstance(event, StageChanged) or event.stage != "discovery":
+            return
+        done["waited"] = True
+        deadline = time.monotonic() + limit
+        while not Path(marker).exists() and time.monotonic() < deadline:
+            time.sleep(0.1)
+
+    return listen
+
+
+def _worker(session_folder: str, steps: int | None, commands: Any, events: Any, marker: str | None = None) -> None:
     """The training process: resume (or start) the session's loop and serve the channel."""
     import threading
 
@@ -59,6 +78,8 @@ def _worker(session_folder: str, steps: int | None, commands: Any, events: Any) 
         from iil_studio.training.session import Session
 
         loop = TrainingLoop.resume(Session.open(session_folder), steps)
+        if marker is not None:
+            loop.subscribe(_wait_for_kernels(marker))
         loop.subscribe(events.put)
         # A SIGTERM to the whole process group (a service manager, `timeout`) stops cleanly too.
         signal.signal(signal.SIGTERM, lambda *_: loop.send(Stop()))
@@ -87,16 +108,28 @@ class TrainingProcess:
     :param steps: a new total step budget (default: the session's).
     """
 
-    def __init__(self, session_folder: str | Path, steps: int | None = None) -> None:
+    def __init__(self, session_folder: str | Path, steps: int | None = None, *, warm_kernels: bool = True) -> None:
         ctx = mp.get_context("spawn")
         self.commands: Any = ctx.Queue()
         self.events: Any = ctx.Queue()
-        self.process = ctx.Process(target=_worker, args=(str(session_folder), steps, self.commands, self.events),
-                                   name="iil-training", daemon=False)
+        self.warm_up: Any = None
+        marker = None
+        if warm_kernels:
+            from iil_studio.symbolic.evaluate import warm_up
+
+            # The kernels compile on the second core while training collects its first
+            # transitions; the loop's first search then loads them from numba's cache.
+            marker = str(Path(session_folder) / ".kernels-ready")
+            Path(marker).unlink(missing_ok=True)
+            self.warm_up = ctx.Process(target=warm_up, args=(marker,), name="iil-warm-up", daemon=True)
+        self.process = ctx.Process(target=_worker, args=(str(session_folder), steps, self.commands, self.events,
+                                                         marker), name="iil-training", daemon=False)
         self.exited: ProcessExited | None = None
 
     def start(self) -> None:
-        """Start the process."""
+        """Start the process (and the kernel warm-up beside it)."""
+        if self.warm_up is not None:
+            self.warm_up.start()
         self.process.start()
 
     @property

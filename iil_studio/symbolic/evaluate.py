@@ -57,6 +57,7 @@ from collections import OrderedDict
 from collections.abc import Iterable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numba import njit, types
@@ -76,6 +77,7 @@ from iil_studio.symbolic.operators import (
 from iil_studio.symbolic.tree import Const, HierarchicalReward, Op, Ref, Reward, Tree, Var, as_tree, token_from_text
 
 __all__ = [
+    "warm_up",
     "BatchEvaluator",
     "BatchResult",
     "StepEvaluator",
@@ -1346,3 +1348,22 @@ def evaluate(reward: Reward, X: np.ndarray, dtype: type | np.dtype = np.float64)
     :return: (N,) in ``dtype``.
     """
     return BatchEvaluator(X, dtype, cache_bytes=0).evaluate([reward]).values[0]
+
+
+def warm_up(marker: str | os.PathLike[str] | None = None) -> float:
+    """Compile (or load from numba's disk cache) the float32 batch kernel and the per-step
+    kernel; returns the seconds it took. On a fresh install the batch kernel takes about
+    20 s to compile once; ``iil-studio serve`` runs this in a separate process while
+    training collects its first transitions, so the first search need not wait for it.
+
+    :param marker: a file to create when done (other processes wait for it).
+    """
+    start = time.perf_counter()
+    X = np.linspace(-1.0, 1.0, 64).reshape(32, 2)
+    tree = Tree.from_prefix("add s0 mul s1 s0")
+    BatchEvaluator(X).evaluate([tree])
+    compile_step(tree)(X[0])
+    if marker is not None:
+        Path(marker).write_text(f"{time.perf_counter() - start:.2f}\n")
+    return time.perf_counter() - start
+
