@@ -291,3 +291,60 @@ def test_train_command_creates_and_resumes(tmp_path):
                  "--method", "iil-r"]) == 2  # would change the method
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "3072", "--quiet"]) == 0
     assert Session.open("cli", tmp_path).metrics()[-1]["step"] >= 3072
+
+
+def test_refit_keeps_locked_constants_and_starts_from_the_edit(tmp_path):
+    cfg = fast_config(method="iil-r", steps=1024, refit_every=2)
+    loop = TrainingLoop(cfg, Session.create("locks", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    inputs = task_inputs(PENDULUM)
+    edited = parse("0.37 * pole_angle + cart_position", inputs)
+    sent = []
+
+    def on(event):
+        if isinstance(event, Metrics) and not sent:
+            sent.append(True)
+            # Discovery is hierarchical: keep the shape, put the edit into the HI tree.
+            from iil_studio.symbolic.edits import put_tree
+
+            reward = put_tree(loop.reward, "hi", edited, inputs)
+            loop.send(SwapReward(reward, author="ana", locked=("hi/root.0.0",)))
+
+    loop.subscribe(on)
+    loop.run()
+    versions = log.of(NewRewardVersion)
+    edit = next(v for v in versions if v.source == "edit")
+    refits = [v for v in versions if v.source == "refit" and v.version > edit.version]
+    assert refits, "no refit after the edit"
+    from iil_studio.symbolic.edits import get_tree
+    from iil_studio.symbolic.tree import parse_path
+
+    for v in refits:
+        node = get_tree(v.reward, "hi").subtree(parse_path("root.0.0"))
+        assert node.tokens[0].value == pytest.approx(0.37)
+        assert "hi/root.0.0" in v.metadata["locked"]
+    stored = loop.session.reward_versions()[-1]
+    assert stored.metadata["locked"] == ["hi/root.0.0"]
+
+
+def test_locking_a_non_constant_is_refused(tmp_path):
+    cfg = fast_config(method="iil-r", steps=512, refit_every=100)
+    loop = TrainingLoop(cfg, Session.create("badlock", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+
+    def on(event):
+        if isinstance(event, Metrics) and event.step == 256:
+            loop.send(SwapReward(loop.reward, locked=("hi/root",)))
+
+    loop.subscribe(on)
+    loop.run()
+    assert any("only constants can be locked" in f.message for f in log.of(CommandFailed))
+
+
+def test_replay_check_reads_the_recording(trained, capsys):
+    from iil_studio.cli import main
+
+    _, session, _, _, root = trained
+    assert main(["replay", session.name, "--sessions-dir", str(root), "--check"]) == 0
+    assert session.recording_id in capsys.readouterr().out
+    assert main(["replay", "nope", "--sessions-dir", str(root), "--check"]) == 2
