@@ -108,10 +108,10 @@ def latex_svg(latex: str, fontsize: int = 13) -> str:
 
 def error_html(message: str, text: str = "", position: int | None = None) -> str:
     """An inline error: the message, and the text with a caret under ``position``."""
-    out = f'<div style="color:#b00020;font-size:0.85em"><b>Error:</b> {html.escape(message)}'
+    out = f'<div class="iil-error"><b>Error:</b> {html.escape(message)}'
     if text and position is not None and 0 <= position <= len(text):
         caret = " " * position + "^"
-        out += (f'<pre data-testid="error-position" style="margin:4px 0;color:#b00020">{html.escape(text)}\n'
+        out += (f'<pre data-testid="error-position">{html.escape(text)}\n'
                 f"{caret}</pre>")
     return out + "</div>"
 
@@ -215,7 +215,11 @@ class Studio:
     # -- the page --------------------------------------------------------------------------
 
     def _build_gui(self) -> None:
+        from iil_studio.web_assets import asset_text
+
         gui = self.server.gui
+        # viser renders <style> in an HTML element, so the page's classes come from web_assets/.
+        gui.add_html(f"<style>{asset_text('studio.css')}</style>")
         gui.add_markdown(f"### iIL Studio\n`{self.session.name}` · **{self.env_id}** · {self.method_label}")
         self.h_stage = gui.add_html("")
         self.h_progress = gui.add_progress_bar(0.0, animated=True)
@@ -407,12 +411,12 @@ class Studio:
         stage = self.stage
         if self.finished:
             stage = f"training {self.finished}"
-        steps = [f'<span style="font-weight:{700 if s == self.stage else 400};'
-                 f'color:{"#2166ac" if s == self.stage else "#888"}">{s}</span>' for s in _STAGES]
+        steps = [f'<span class="{"iil-stage-current" if s == self.stage else "iil-stage"}">{s}</span>'
+                 for s in _STAGES]
         total = self.session.config.get("steps", 0)
         self.h_stage.content = (
             f'<div data-testid="status"><div>Stage: <b data-testid="stage">{html.escape(stage)}</b> '
-            f'({" → ".join(steps)})</div><div style="font-size:0.85em;color:#555">{html.escape(self.stage_message)}</div>'
+            f'({" → ".join(steps)})</div><div class="iil-muted">{html.escape(self.stage_message)}</div>'
             f'<div>step <b data-testid="step">{self.step}</b> / {total} · reward version '
             f'<b data-testid="version">{self.version}</b></div></div>'
         )
@@ -506,9 +510,7 @@ class Studio:
         svg = render_tree_svg(reward, self.inputs, values=self._current_values() if self.pending is None else None,
                               selected=(sel.target, sel.path) if sel else None, title=title)
         # Natural size in a scrolling box: a 40-node tree shrunk to the panel is unreadable.
-        svg = svg.replace('style="max-width:100%;height:auto"', 'style="max-width:none"', 1)
-        self.h_tree.content = (f'<div data-testid="tree" style="overflow:auto;max-height:640px;'
-                               f'border:1px solid #eee">{svg}</div>')
+        self.h_tree.content = f'<div data-testid="tree" class="iil-tree-box">{svg}</div>'
 
     def _refresh_formula(self) -> None:
         self._mark("formula")
@@ -525,10 +527,10 @@ class Studio:
             latex = ""
         formula = latex_svg(latex) if latex else ""
         text = (f"<div><b>Formula (v{self.version})</b></div>"
-                f'<div data-testid="formula" style="overflow-x:auto">{formula}</div>'
-                f'<pre style="white-space:pre-wrap;font-size:0.8em">{html.escape(to_infix(tree, self.inputs))}</pre>')
+                f'<div data-testid="formula" class="iil-formula">{formula}</div>'
+                f'<pre class="iil-infix">{html.escape(to_infix(tree, self.inputs))}</pre>')
         if self.refit_notice:
-            text += f'<div data-testid="refit-notice" style="background:#fff4e5;padding:4px">{html.escape(self.refit_notice)}</div>'
+            text += f'<div data-testid="refit-notice" class="iil-notice">{html.escape(self.refit_notice)}</div>'
         self.h_formula.content = text
 
     def _refresh_versions(self) -> None:
@@ -538,10 +540,10 @@ class Studio:
             rows.append(
                 f"<tr><td>v{v.version}</td><td>{html.escape(v.source)}</td><td>{html.escape(v.author)}</td>"
                 f"<td>{v.step}</td><td>{'' if r is None else f'{r:.4f}'}</td>"
-                f"<td style='white-space:pre-wrap;font-size:0.8em'>{html.escape(v.changes[:400])}</td></tr>"
+                f"<td class='iil-changes'>{html.escape(v.changes[:400])}</td></tr>"
             )
         self.h_versions.content = (
-            '<table data-testid="versions" style="font-size:0.85em;border-collapse:collapse;width:100%">'
+            '<table data-testid="versions" class="iil-table">'
             "<tr><th>ver</th><th>source</th><th>by</th><th>step</th><th>R</th><th>what changed</th></tr>"
             + "".join(rows) + "</table>"
         )
@@ -674,11 +676,11 @@ class Studio:
         before, after = evaluate(current, X), evaluate(pending, X)
         mb, ma = fit_metrics(before, cost), fit_metrics(after, cost)
         self.h_preview.content = (
-            '<table data-testid="preview" style="font-size:0.9em"><tr><th></th><th>now</th><th>edited</th></tr>'
+            '<table data-testid="preview" class="iil-table"><tr><th></th><th>now</th><th>edited</th></tr>'
             f"<tr><td>R</td><td>{mb.r:.4f}</td><td><b>{ma.r:.4f}</b></td></tr>"
             f"<tr><td>RMSE</td><td>{mb.rmse:.4g}</td><td><b>{ma.rmse:.4g}</b></td></tr>"
             f"<tr><td>disagreement</td><td>{mb.disagreement:.1%}</td><td><b>{ma.disagreement:.1%}</b></td></tr>"
-            f"</table><div style='font-size:0.8em'>on {len(cost)} transitions of the cost dataset</div>"
+            f"</table><div class='iil-small'>on {len(cost)} transitions of the cost dataset</div>"
         )
         idx = np.random.default_rng(0).permutation(len(cost))[:1500]
         sc = _figure("Learned vs expert cost")
