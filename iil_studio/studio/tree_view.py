@@ -703,13 +703,14 @@ def render_tree_svg(
         drawn.append(_Drawn(target, tree, lay, labels, tv, panel_title, accent))
     s = float(scale) if scale is not None and scale > 0 else robust_scale(shown_values)
 
-    # Panels: the first on top, the LO trees side by side below it, the narrower row centred.
+    # Panels: the first on top, the LO trees side by side below it, all flush left, so a
+    # drawing wider than its box (it scrolls) opens on the HI tree's root, not on a margin.
     top = _TITLE_H if title else 0.0
     first, rest = drawn[0], drawn[1:]
     row_w = sum(d.panel_w for d in rest) + _PANEL_GAP * max(len(rest) - 1, 0)
     width = max(first.panel_w, row_w, _LEGEND_W if has_values else 0.0, len(title) * _CHAR_W * 1.1 if title else 0.0)
-    first.ox, first.oy = (width - first.panel_w) / 2.0, top
-    x = (width - row_w) / 2.0
+    first.ox, first.oy = 0.0, top
+    x = 0.0
     row_y = top + first.panel_h + _PANEL_GAP * 2
     for d in rest:
         d.ox, d.oy = x, row_y
