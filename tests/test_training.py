@@ -348,3 +348,30 @@ def test_replay_check_reads_the_recording(trained, capsys):
     assert main(["replay", session.name, "--sessions-dir", str(root), "--check"]) == 0
     assert session.recording_id in capsys.readouterr().out
     assert main(["replay", "nope", "--sessions-dir", str(root), "--check"]) == 2
+
+
+def test_bench_grid_writes_table_curves_and_json(tmp_path):
+    from iil_studio.cli import main
+
+    out = tmp_path / "bench"
+    args = ["bench", "--envs", PENDULUM, "--methods", "ppo", "--seeds", "0,1", "--steps", "2048", "--out", str(out)]
+    assert main(args) == 0
+    table = (out / "table.md").read_text()
+    assert "| InvertedPendulum-v5 | ppo |" in table and "± " in table
+    png = (out / "curves-InvertedPendulum-v5.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    data = json.loads((out / "bench.json").read_text())
+    assert data["summary"][PENDULUM]["ppo"]["seeds"] == 2 and len(data["runs"]) == 2
+    # A second run reuses the finished sessions instead of training again.
+    assert main(args) == 0
+    assert json.loads((out / "bench.json").read_text())["seconds"] < data["seconds"]
+    assert main(["bench", "--envs", PENDULUM, "--methods", "magic", "--out", str(out)]) == 2
+
+
+def test_steps_to_reach_and_final_return():
+    from iil_studio.training.bench import final_return, steps_to_reach
+
+    rows = [{"step": 1000 * i, "task_return": float(i)} for i in range(1, 21)]
+    assert final_return(rows) == pytest.approx((19 + 20) / 2)
+    assert steps_to_reach(rows, 10.0) == 11_000  # the 3-epoch mean first reaches 10 at epoch 11
+    assert np.isnan(steps_to_reach(rows, 100.0))
