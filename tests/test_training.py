@@ -375,3 +375,21 @@ def test_steps_to_reach_and_final_return():
     assert final_return(rows) == pytest.approx((19 + 20) / 2)
     assert steps_to_reach(rows, 10.0) == 11_000  # the 3-epoch mean first reaches 10 at epoch 11
     assert np.isnan(steps_to_reach(rows, 100.0))
+
+
+def test_sparse_hopper_trains_with_the_shipped_demonstrations(tmp_path):
+    cfg = TrainConfig(env="iil_studio/HopperSparse-v0", method="iil-r", steps=1024, refit_every=2, **FAST)
+    loop = TrainingLoop(cfg, Session.create("hopper", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    assert loop.run() == "done"
+    rows = loop.session.metrics()
+    assert rows[-1]["step"] >= 1024 and rows[-1]["reward_version"] >= 1
+    # The task reward is sparse (paid every 20 steps) while the dense return is kept beside it.
+    snap = log.of(RolloutSnapshot)[-1].rollout
+    paid = np.flatnonzero(snap.task_reward)
+    assert snap.length < 20 or (len(paid) <= snap.length // 20 + 1 and snap.dense_reward.astype(bool).sum() > len(paid))
+    assert snap.task_return == pytest.approx(snap.dense_return)
+    # Trees read as the task's input names, never as bare column indices.
+    import re
+
+    assert not re.search(r"\bs\d+\b", log.of(NewRewardVersion)[0].infix)
