@@ -43,7 +43,7 @@ from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.evaluate import evaluate
 from iil_studio.symbolic.operators import OPERATORS
 from iil_studio.symbolic.text import to_infix, to_latex
-from iil_studio.symbolic.tree import Reward, as_tree
+from iil_studio.symbolic.tree import Const, Reward, as_tree, parse_path
 from iil_studio.tasks import make_env
 from iil_studio.training.loop import (
     CheckpointSaved,
@@ -384,7 +384,7 @@ class Studio:
             return  # a person is replaying a chosen episode: new snapshots only join the list
         self.rollout = rollout
         self.player.load(rollout)
-        self._refresh_rollout()
+        self._refresh_branches()
 
     def _on_frame(self, frame: int) -> None:
         with self.lock:
@@ -403,7 +403,7 @@ class Studio:
         self._refresh_versions()
         self._refresh_node_list()
         self._refresh_explain()
-        self._refresh_rollout()
+        self._refresh_branches()
         self.h_redo.disabled = not self.redo_stack
         self.h_undo.disabled = not self.undo_stack
 
@@ -573,9 +573,6 @@ class Studio:
         except RewardError as exc:
             self.h_explain.content = f"Cannot describe this reward: {exc}"
 
-    def _refresh_rollout(self) -> None:
-        self._refresh_branches()
-
     def _refresh_branches(self) -> None:
         self._mark("branches")
 
@@ -601,7 +598,7 @@ class Studio:
             is_const = entry.kind == "const"
             self.h_const.visible = self.h_set_const.visible = self.h_lock.visible = is_const
             if is_const:
-                node = edits.get_tree(reward, entry.target).subtree(_path(entry.path))
+                node = edits.get_tree(reward, entry.target).subtree(parse_path(entry.path))
                 self.h_const.value = float(node.tokens[0].value)
                 self.h_lock.value = f"{entry.target}/{entry.path}" in self.locks
             ops = []
@@ -741,10 +738,10 @@ class Studio:
     def _is_const(reward: Reward, key: str) -> bool:
         target, _, path = key.partition("/")
         try:
-            node = edits.get_tree(reward, target).subtree(_path(path))
+            node = edits.get_tree(reward, target).subtree(parse_path(path))
         except (RewardError, IndexError, ValueError):
             return False
-        return len(node) == 1 and type(node.tokens[0]).__name__ == "Const"
+        return len(node) == 1 and isinstance(node.tokens[0], Const)
 
     # -- lifetime --------------------------------------------------------------------------
 
@@ -769,8 +766,3 @@ class Studio:
         self.player.close()
         self.server.stop()
 
-
-def _path(text: str) -> Any:
-    from iil_studio.symbolic.tree import parse_path
-
-    return parse_path(text)

@@ -716,9 +716,9 @@ class TrainingLoop:
             r.training_step = step
         self._drain_transitions()
         rollouts = self.recorders[0].drain_rollouts()
-        extra: dict[str, float] = {}
         if step < self._next_metrics:
             return
+        extra: dict[str, float] = {}
         self._epoch += 1
         self._next_metrics = step + cfg.epoch_steps
         if self.method.gail_reward:
