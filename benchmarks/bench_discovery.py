@@ -3,7 +3,8 @@
     python benchmarks/bench_discovery.py --json benchmarks/results/discovery.json
 
 * speed — one generator iteration (sample 256 + evaluate on 10^4 samples + update), split
-  into sampling, evaluation and update (median of ``--speed-iterations``);
+  into sampling, evaluation and update (median of ``--speed-iterations``), then a whole
+  iteration with the genetic offspring, and the neighbourhood search's step beside it;
 * recovery — every planted expression of :data:`PLANTED_HOPPER` over real Hopper-v5
   transitions, searched flat and hierarchical with ``--budget`` seconds each; recovered
   means R >= 0.999 on held-out samples or sympy equivalence with the planted tree; the
@@ -72,6 +73,13 @@ def bench_speed(X: np.ndarray, iterations: int, mode: str) -> dict:
             if i >= 2:
                 times["with_mutations"].append(time.perf_counter() - t0)
         del times["sample"], times["evaluate"], times["update"], times["total"]
+    # The neighbourhood search beside each iteration (its first calls score the enumerated
+    # short trees; later ones expand kept trees' neighbourhoods).
+    times["neighbourhood"] = []
+    for _ in range(iterations):
+        t0 = time.perf_counter()
+        search._neighbourhood_step()
+        times["neighbourhood"].append(time.perf_counter() - t0)
     return {k: statistics.median(v) for k, v in times.items()} | {"samples": search.fit_data.n, "mode": mode}
 
 
@@ -83,9 +91,12 @@ def _recovered(tree: Tree, planted: Tree, heldout: CostDataset) -> tuple[bool, f
 
 
 def run_ours(ds: CostDataset, planted: Tree, clean_heldout: CostDataset, mode: str, budget: float, seed: int,
-             rule: str = "risk_seeking") -> dict:
+             rule: str = "risk_seeking", neighbourhood: int | None = None) -> dict:
     """One search; stops as soon as the best tree counts as recovered."""
-    search = Discovery(ds, DiscoveryConfig(mode=mode, budget_seconds=budget, seed=seed, update_rule=rule))
+    cfg = DiscoveryConfig(mode=mode, budget_seconds=budget, seed=seed, update_rule=rule)
+    if neighbourhood is not None:
+        cfg.neighbourhood = neighbourhood
+    search = Discovery(ds, cfg)
     found: dict = {}
     last = {"key": None}
 
@@ -145,7 +156,11 @@ def main() -> None:
     ap.add_argument("--speed-iterations", type=int, default=20)
     ap.add_argument("--only", default="speed,recovery,gplearn,noise,rules", help="comma-separated parts to run")
     ap.add_argument("--exprs", type=int, default=len(PLANTED_HOPPER), help="use the first N planted expressions")
+    ap.add_argument("--pick", default=None, metavar="I,J,...", help="use only these planted expressions (0-based indices)")
     ap.add_argument("--noise-p", type=float, default=0.1)
+    ap.add_argument("--neighbourhood", type=int, default=None, metavar="N",
+                    help="trees per iteration for the neighbourhood search (default: the config's; 0: the generator "
+                         "and genetic operators alone, the ablation)")
     ap.add_argument("--noise-budget", type=float, default=None, help="seconds per noisy search (default --budget)")
     ap.add_argument("--rules-budget", type=float, default=20.0,
                     help="seconds per search when comparing the update rules (part 'rules', flat searches)")
@@ -159,11 +174,13 @@ def main() -> None:
             bench_speed(X, args.speed_iterations, "hierarchical"),
         ]
         for s in out["speed"]:
-            keys = ("total", "sample", "evaluate", "update", "with_mutations")
+            keys = ("total", "sample", "evaluate", "update", "with_mutations", "neighbourhood")
             split = "  ".join(f"{k} {1000 * s[k]:.1f} ms" for k in keys if k in s)
             print(f"speed [{s['mode']}] per iteration: {split}  ({s['samples']} samples)")
     suites = {}
     exprs = PLANTED_HOPPER[: args.exprs]
+    if args.pick:
+        exprs = tuple(PLANTED_HOPPER[int(i)] for i in args.pick.split(","))
     for name in ("recovery", "noise"):
         if name not in parts:
             continue
@@ -175,7 +192,7 @@ def main() -> None:
             row = {"planted": expr}
             budget = args.noise_budget if name == "noise" and args.noise_budget else args.budget
             for mode in ("flat", "hierarchical"):
-                row[mode] = run_ours(data, planted, heldout, mode, budget, args.seed)
+                row[mode] = run_ours(data, planted, heldout, mode, budget, args.seed, neighbourhood=args.neighbourhood)
             if name == "recovery" and "gplearn" in parts:
                 row["gplearn"] = run_gplearn(data, heldout, args.budget, args.seed)
             rows.append(row)
@@ -210,7 +227,8 @@ def main() -> None:
             train, heldout = clean.split(0.2, args.seed)
             row = {"planted": expr}
             for rule in ("risk_seeking", "reinforce"):
-                row[rule] = run_ours(train, planted, heldout, "flat", args.rules_budget, args.seed, rule)
+                row[rule] = run_ours(train, planted, heldout, "flat", args.rules_budget, args.seed, rule,
+                                     neighbourhood=args.neighbourhood)
             rows.append(row)
             print(f"rules    {expr:70.70}  " + "  ".join(
                 f"{rule}: {'yes' if row[rule]['recovered'] else 'no '} R={row[rule]['heldout_r']:.4f}"

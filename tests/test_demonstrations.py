@@ -57,6 +57,29 @@ def test_expert_records_again_from_a_saved_teacher(expert_run, tmp_path, capsys)
     assert not (tmp_path / "InvertedPendulum-v5-teacher.zip").exists()
 
 
+def test_bundled_hopper_teacher_hops(tmp_path, capsys):
+    """The shipped Hopper teacher is the one its demonstrations report: it hops the whole episode."""
+    code = main(["expert", "--env", "iil_studio/HopperSparse-v0", "--teacher", "bundled", "--transitions", "200",
+                 "--eval-episodes", "1", "--out", str(tmp_path), "--quiet"])
+    assert code == 0
+    meta = load_demonstrations(tmp_path / "Hopper-v5.npz").metadata
+    shipped = load_demonstrations(bundled_demonstrations("Hopper-v5")).metadata
+    assert meta["teacher_mean_return"] > 3000 and shipped["teacher_mean_return"] > 3000
+    assert meta["steps_trained"] == shipped["steps_trained"]
+
+
+def test_teacher_training_keeps_its_best_policy():
+    from iil_studio.demonstrations.teacher import evaluate_teacher, train_teacher
+
+    teacher = train_teacher("InvertedPendulum-v5", 4096, seed=0, progress_bar=False, eval_every=1024, eval_episodes=2)
+    steps = [s for s, _ in teacher.evaluations]
+    assert steps[:4] == [1024, 2048, 3072, 4096] and len(steps) >= 5  # and once more at the end
+    best_step, best_return = max(teacher.evaluations, key=lambda e: e[1])
+    assert teacher.selected_step == best_step
+    # The evaluation episodes are seeded: the restored policy scores exactly the best return.
+    assert np.mean(evaluate_teacher(teacher, 2, seed=10_000)) == pytest.approx(best_return)
+
+
 def test_expert_user_errors_exit_2(tmp_path, capsys):
     assert main(["expert", "--env", "Nope-v0", "--out", str(tmp_path)]) == 2
     assert "known tasks" in capsys.readouterr().err

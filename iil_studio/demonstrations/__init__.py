@@ -219,6 +219,18 @@ def bundled_demonstrations(env_id: str) -> Path:
     return path
 
 
+def bundled_teacher(env_id: str) -> Path:
+    """The teacher (SB3 ``.zip``, with its ``-vecnormalize.pkl`` beside it) that recorded
+    the shipped demonstrations of ``env_id``; :class:`DemonstrationError` if none ships."""
+    base = get_task(env_id).base_env
+    path = bundled_folder() / f"{base}-teacher.zip"
+    if not path.is_file():
+        shipped = sorted(p.name.removesuffix("-teacher.zip") for p in bundled_folder().glob("*-teacher.zip")) or ["none"]
+        raise DemonstrationError(f"no teacher ships for {base}; shipped: {', '.join(shipped)}. "
+                                 f"Train one with: iil-studio expert --env {base} --out DIR")
+    return path
+
+
 __all__ = [
     "FORMAT",
     "FORMAT_VERSION",
@@ -226,6 +238,7 @@ __all__ = [
     "Demonstrations",
     "bundled_demonstrations",
     "bundled_folder",
+    "bundled_teacher",
     "load_demonstrations",
     "save_demonstrations",
 ]

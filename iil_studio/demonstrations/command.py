@@ -32,7 +32,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("demonstrations"), metavar="DIR", help="output folder (default ./demonstrations)")
     p.add_argument("--eval-episodes", type=positive_int, default=10, metavar="E",
                    help="episodes of the teacher's return evaluation (default 10)")
-    p.add_argument("--teacher", type=Path, default=None, metavar="ZIP", help="record from this saved teacher .zip instead of training")
+    p.add_argument("--eval-every", type=int, default=50_000, metavar="N",
+                   help="evaluate the teacher every N training steps and keep the best policy (default 50000; 0: keep the last)")
+    p.add_argument("--teacher", type=Path, default=None, metavar="ZIP",
+                   help="record from this saved teacher .zip instead of training ('bundled': the one that ships for ENV)")
     p.add_argument("--threads", type=positive_int, default=1, metavar="T",
                    help="PyTorch threads (default 1: small MLPs train fastest on one thread)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -53,9 +56,15 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--out {args.out} is a file, expected a folder")
     torch.set_num_threads(args.threads)
     if args.teacher is not None:
+        if str(args.teacher) == "bundled":
+            from iil_studio.demonstrations import bundled_teacher
+
+            args.teacher = bundled_teacher(spec.base_env)
         teacher = load_teacher(args.teacher, spec.base_env)
     else:
-        teacher = train_teacher(spec.env_id, args.steps, seed=args.seed, progress_bar=not args.quiet)
+        log = None if args.quiet else (lambda line: print(line, flush=True))
+        teacher = train_teacher(spec.env_id, args.steps, seed=args.seed, progress_bar=not args.quiet,
+                                eval_every=args.eval_every or None, log=log)
     demos = record_demonstrations(teacher, args.transitions, seed=args.seed, eval_episodes=args.eval_episodes,
                                   task=spec.env_id)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,11 @@ near-optimal solution". A teacher always trains on the dense base environment of
 (a sparse variant only changes the reward, and a teacher should be an expert on the task
 itself). Hyper-parameters (:data:`TEACHER_CONFIGS`) are rl-baselines3-zoo's tuned PPO
 settings for the MuJoCo v3 tasks (``hyperparams/ppo.yml``; Ant uses the zoo's untuned
-defaults), with observation and reward normalisation by SB3's ``VecNormalize``. The
+defaults, and Hopper SB3's PPO defaults, because the zoo's Hopper settings learned to stand
+rather than hop on Hopper-v5), with observation and reward normalisation by SB3's
+``VecNormalize``. PPO's last policy is often not its best (on Hopper it swings between
+hopping and standing), so training evaluates the deterministic policy every
+``eval_every`` steps and keeps the best one. The
 InvertedPendulum teacher uses a fast setting of our own (rollouts of 512 steps, 10 epochs,
 learning rate 10^-3) that balances the pole for all 1000 steps within about 10^4 steps.
 
@@ -17,7 +21,7 @@ from __future__ import annotations
 
 import json
 import zipfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import closing
 from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
@@ -27,6 +31,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
 
 from iil_studio import __version__
 from iil_studio.demonstrations import DemonstrationError, Demonstrations
@@ -94,9 +99,9 @@ _ZOO_RELU = {"net_arch": (256, 256), "activation": "relu", "log_std_init": -2.0,
 
 #: Teacher hyper-parameters per base environment.
 TEACHER_CONFIGS: dict[str, TeacherConfig] = {
-    "Hopper-v5": TeacherConfig(
-        n_steps=512, batch_size=32, n_epochs=5, learning_rate=9.80828e-05, gamma=0.999, gae_lambda=0.99,
-        clip_range=0.2, ent_coef=0.00229519, vf_coef=0.835671, max_grad_norm=0.7, **_ZOO_RELU),
+    # The zoo's Hopper settings (gamma 0.999) learned only to stand here (return 1008 after
+    # 10^6 steps); SB3's defaults hop (see the README for the shipped teacher's return).
+    "Hopper-v5": TeacherConfig(),
     "HalfCheetah-v5": TeacherConfig(
         n_steps=512, batch_size=64, n_epochs=20, learning_rate=2.0633e-05, gamma=0.98, gae_lambda=0.92,
         clip_range=0.1, ent_coef=0.000401762, vf_coef=0.58096, max_grad_norm=0.8, **_ZOO_RELU),
@@ -121,12 +126,16 @@ class Teacher:
     :param env_id: the dense Gymnasium environment it was trained on.
     :param normalizer: the ``VecNormalize`` of training (frozen), or ``None``.
     :param config: the hyper-parameters it was trained with, when known.
+    :param selected_step: the training step of the kept policy, when the best was kept.
+    :param evaluations: (step, mean deterministic return) of each evaluation in training.
     """
 
     model: PPO
     env_id: str
     normalizer: VecNormalize | None = None
     config: TeacherConfig | None = None
+    selected_step: int | None = None
+    evaluations: list[tuple[int, float]] | None = None
 
     @property
     def steps_trained(self) -> int:
@@ -157,7 +166,8 @@ def _normalizer_path(zip_path: Path) -> Path:
 
 
 def train_teacher(env_id: str, steps: int | None = None, seed: int = 0, config: TeacherConfig | None = None,
-                  progress_bar: bool = True) -> Teacher:
+                  progress_bar: bool = True, eval_every: int | None = None, eval_episodes: int = 5,
+                  log: Callable[[str], None] | None = None) -> Teacher:
     """Train a PPO teacher on the dense base environment of ``env_id``.
 
     :param env_id: a task id; a sparse variant trains on its base environment.
@@ -165,6 +175,11 @@ def train_teacher(env_id: str, steps: int | None = None, seed: int = 0, config: 
     :param seed: seeds the environment, PyTorch and the policy.
     :param config: hyper-parameters (default :func:`teacher_config`).
     :param progress_bar: show SB3's progress bar.
+    :param eval_every: every this many steps (and at the end), evaluate the deterministic
+        policy over ``eval_episodes`` episodes and return the best one seen rather than the
+        last (``None``: the last).
+    :param eval_episodes: episodes per evaluation.
+    :param log: receives one line per evaluation.
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
@@ -178,11 +193,71 @@ def train_teacher(env_id: str, steps: int | None = None, seed: int = 0, config: 
     venv = make_vec_env(spec.base_env, n_envs=1, seed=seed)
     normalizer = VecNormalize(venv, gamma=config.gamma) if config.normalize else None
     model = PPO("MlpPolicy", normalizer or venv, seed=seed, device="cpu", verbose=0, **config.ppo_kwargs())
-    model.learn(total_timesteps=steps, progress_bar=progress_bar)
+    keep = _KeepBest(spec.base_env, eval_every, eval_episodes, seed, log) if eval_every else None
+    model.learn(total_timesteps=steps, progress_bar=progress_bar, callback=keep)
     if normalizer is not None:
         normalizer.training = False
         normalizer.norm_reward = False
-    return Teacher(model, spec.base_env, normalizer, config)
+    if keep is None:
+        return Teacher(model, spec.base_env, normalizer, config)
+    keep.restore(model, normalizer)
+    return Teacher(model, spec.base_env, normalizer, config, keep.best_step, keep.history)
+
+
+class _KeepBest(BaseCallback):
+    """Every ``every`` steps, evaluate the deterministic policy and keep the best one seen.
+
+    PPO on Hopper swings between hopping and merely standing (the healthy reward pays for
+    both), so the final policy is often not the best one the run produced. Evaluating
+    with the training normaliser's current statistics matches how :meth:`Teacher.act`
+    will use them.
+    """
+
+    def __init__(self, env_id: str, every: int, episodes: int, seed: int,
+                 log: Callable[[str], None] | None = None) -> None:
+        super().__init__()
+        self.env_id, self.every, self.episodes, self.seed, self.log = env_id, every, episodes, seed, log
+        self.best_return = -np.inf
+        self.best_step = 0
+        self.history: list[tuple[int, float]] = []
+        self._next = every
+        self._best: dict[str, Any] | None = None
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._next += self.every
+            self._evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        self._evaluate()
+
+    def _evaluate(self) -> None:
+        import copy
+
+        normalizer = self.model.get_vec_normalize_env()
+        frozen = None
+        if normalizer is not None:
+            frozen = copy.deepcopy(normalizer)
+            frozen.training, frozen.norm_reward = False, False
+        returns = evaluate_teacher(Teacher(self.model, self.env_id, frozen), self.episodes, self.seed + 10_000)
+        mean = float(np.mean(returns))
+        self.history.append((int(self.num_timesteps), mean))
+        if self.log is not None:
+            self.log(f"step {self.num_timesteps}: deterministic return {mean:.1f} over {self.episodes} episodes"
+                     f" (best {max(mean, self.best_return):.1f})")
+        if mean > self.best_return:
+            self.best_return, self.best_step = mean, int(self.num_timesteps)
+            self._best = {"policy": copy.deepcopy(self.model.policy.state_dict()),
+                          "obs_rms": copy.deepcopy(normalizer.obs_rms) if normalizer is not None else None}
+
+    def restore(self, model: PPO, normalizer: VecNormalize | None) -> None:
+        """Put the best policy (and the statistics it was evaluated with) into ``model``."""
+        if self._best is None:
+            return
+        model.policy.load_state_dict(self._best["policy"])
+        if normalizer is not None and self._best["obs_rms"] is not None:
+            normalizer.obs_rms = self._best["obs_rms"]
 
 
 def load_teacher(path: str | Path, env_id: str) -> Teacher:
@@ -269,6 +344,7 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
     ``n_transitions``, ``episodes`` (started in the recording), ``complete_episodes``,
     ``teacher_mean_return`` and ``teacher_std_return`` over ``teacher_eval_episodes``,
     ``teacher_algorithm``, ``teacher_hyperparameters`` (when known), ``steps_trained``,
+    ``teacher_selected_step`` and ``teacher_training_evaluations`` (when the best policy was kept),
     ``seed``, ``date`` (UTC) and ``versions``.
 
     :param teacher: the policy to record.
@@ -299,6 +375,8 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
         "teacher_algorithm": "PPO (stable-baselines3), deterministic actions",
         "teacher_hyperparameters": asdict(teacher.config) if teacher.config else None,
         "steps_trained": teacher.steps_trained,
+        "teacher_selected_step": teacher.selected_step,
+        "teacher_training_evaluations": teacher.evaluations,
         "seed": seed,
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
         "versions": _versions(),

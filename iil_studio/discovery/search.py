@@ -26,6 +26,7 @@ from iil_studio.discovery.generator import GeneratorBank, TreeBatch
 from iil_studio.discovery.hall_of_fame import HallOfFame, reward_key
 from iil_studio.discovery.library import TokenLibrary
 from iil_studio.discovery.mutation import offspring
+from iil_studio.discovery.neighbourhood import NeighbourhoodSearch
 from iil_studio.discovery.policy_gradient import PolicyGradient, UpdateRule
 from iil_studio.discovery.training_signal import FitMetrics, fit_metrics, nrmse_batch, training_signal
 from iil_studio.symbolic.errors import RewardError
@@ -48,6 +49,8 @@ from iil_studio.symbolic.tree import (
 )
 
 STATE_FORMAT = "iil-studio/discovery-state"
+#: Samples the neighbourhood search ranks trees on.
+NEIGHBOURHOOD_SAMPLES = 2048
 STATE_VERSION = 1
 
 
@@ -97,6 +100,10 @@ class DiscoveryConfig:
         :mod:`iil_studio.discovery.mutation`) evaluated beside each generator batch (0: off).
     :param length_loc: soft length prior: operators are discouraged past this position
         (``None``: off).
+    :param neighbourhood: trees scored per iteration by the neighbourhood search around
+        the best short trees (:mod:`iil_studio.discovery.neighbourhood`; 0: off, and no
+        enumeration either).
+    :param enumerate_length: every tree up to this many tokens is scored at the start.
     """
 
     mode: Literal["hierarchical", "flat"] = "hierarchical"
@@ -128,6 +135,8 @@ class DiscoveryConfig:
     replay_size: int = 10
     mutations: int = 256
     length_loc: float | None = 10.0
+    neighbourhood: int = 2000
+    enumerate_length: int = 3
 
     def __post_init__(self) -> None:
         self.operators = tuple(self.operators)
@@ -144,6 +153,11 @@ class DiscoveryConfig:
         for name in ("max_length", "lo_max_length", "n_lo", "batch_size", "hidden", "max_samples"):
             if getattr(self, name) < 1:
                 raise DiscoveryError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if self.neighbourhood < 0:
+            raise DiscoveryError(f"neighbourhood must be 0 (off) or positive, got {self.neighbourhood}")
+        if not 0 <= self.enumerate_length <= 4:
+            # Length 5 would be ~10^7 trees on the full library.
+            raise DiscoveryError(f"enumerate_length must be between 0 and 4, got {self.enumerate_length}")
         if self.budget_seconds <= 0:
             raise DiscoveryError(f"budget_seconds must be positive, got {self.budget_seconds}")
 
@@ -383,6 +397,8 @@ class Discovery:
         self.fit_data = self.train.subset(np.sort(idx))
         self.evaluator = BatchEvaluator(self.fit_data.X)
         self.cost = self.fit_data.cost
+        # Rebuilt (and the short trees enumerated again) on the next iteration.
+        self.neighbourhood: NeighbourhoodSearch | None = None
 
     def _fits_libraries(self, reward: Reward) -> bool:
         if self.cfg.mode == "flat":
@@ -547,6 +563,59 @@ class Discovery:
             pos += len(kids)
         return r
 
+    def _neighbourhood_step(self) -> float:
+        """Score the neighbourhoods of the best short trees (all short trees on the first
+        call) and offer what they hold; returns the best R among them."""
+        cfg = self.cfg
+        ns = self.neighbourhood
+        if ns is None:
+            lib = (self.flat.lib if cfg.mode == "flat" else
+                   TokenLibrary.build(self.dataset.q, cfg.operators, cfg.constants, 0, cfg.max_length, cfg.min_length))
+            n = self.fit_data.n
+            idx = np.sort(self.rng.permutation(n)[:NEIGHBOURHOOD_SAMPLES])
+            ns = self.neighbourhood = NeighbourhoodSearch(lib, self.fit_data.X[idx], self.cost[idx],
+                                                          cfg.enumerate_length)
+        trees, r_sub = ns.step(cfg.neighbourhood)
+        # The search's best joins the kept trees, and its neighbourhood is searched next.
+        best = as_tree(self.best)
+        if len(best) <= ns.expand_length and best.prefix() not in ns.expanded:
+            ns.consider([best], *ns.score([best]), first=True)
+        if not trees:
+            return -np.inf
+        # Scores on the subsample rank; the few that may enter are rescored on all the data.
+        top = np.argsort(-r_sub)[: self.cfg.hall_of_fame_size]
+        trees = [trees[i] for i in top]
+        r = self._score(trees)
+        if cfg.mode == "flat":
+            self._offer(trees, r)
+            self.flat.remember(0, trees, r)
+        else:
+            self._offer_flat_as_hierarchical(trees, r)
+        return float(r.max())
+
+    def _offer_flat_as_hierarchical(self, trees: Sequence[Tree], r: np.ndarray) -> None:
+        """Offer flat trees to a hierarchical search, split by :func:`decompose`; the LO
+        generators a split does not use keep the current best's LO trees."""
+        best = self.best
+        assert isinstance(best, HierarchicalReward)
+        k = self.lo.bank.k
+        top = np.argsort(-r)[: self.cfg.hall_of_fame_size]
+        cands, rs = [], []
+        for i in top:
+            if r[i] <= self.hof.worst_r and r[i] <= self.best_r:
+                break
+            h = decompose(trees[i], k, self.cfg.lo_max_length)
+            try:
+                h = HierarchicalReward(h.hi, tuple(h.lo) + best.lo[len(h.lo):], max(self.cfg.max_length, len(h.hi)),
+                                       self.cfg.lo_max_length)
+            except RewardError:
+                continue
+            if self._fits_libraries(h):
+                cands.append(h)
+                rs.append(r[i])
+        if cands:
+            self._offer(cands, np.array(rs))
+
     # -- the loop -----------------------------------------------------------------------
     def run(
         self,
@@ -577,6 +646,8 @@ class Discovery:
                     batch_best, unique = self._flat_iteration()
                 else:
                     batch_best, unique = self._hierarchical_iteration()
+                if self.cfg.neighbourhood > 0:
+                    batch_best = max(batch_best, self._neighbourhood_step())
                 self.iteration += 1
                 self.elapsed = base_elapsed + time.perf_counter() - t0
                 self.history.append(

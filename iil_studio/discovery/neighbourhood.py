@@ -1,0 +1,353 @@
+"""Neighbourhood search around the best short trees, mixed into the generator's search.
+
+Reward-like trees are thresholds and conditions, and for them the training signal is flat
+almost everywhere. ``smaller_than(abs(torso_angle), 0.1)`` is four tokens, but a tree one
+token away from it scores little better than a constant, while long smooth trees that
+approximate the step score R ≈ 0.95 and fill the generator's memory. Random mutation of
+those elites rarely lands on the short answer. Two systematic steps do:
+
+* **enumeration** — every valid tree of up to :data:`ENUMERATE_LENGTH` tokens is scored
+  once at the start (about 10^4 trees, a fraction of a second);
+* **expansion** — each iteration, the *complete* one-step neighbourhood of a few kept
+  trees is scored: every point change, every wrap in a unary operator, every wrap in a
+  binary operator with a leaf or a kept small tree as the other argument, every
+  replacement of a subtree by a kept small tree and every hoist.
+
+Trees are kept per length under two criteria: R itself, and R after the best affine
+rescaling, ``1 / (1 + sqrt(1 - ρ²))`` with ρ the correlation with the cost. The second keeps
+trees of the right shape and the wrong scale or offset (``abs(torso_angle)`` for the step
+above, ``forward_velocity`` for ``0.5 * forward_velocity``), which are one wrap away from
+the answer. This is the beam search of symbolic-regression practice (FFX, the brute-force
+stage of AI Feynman) run beside the generator; the generator is trained on what it finds
+through its replay memory, as with the genetic operators of
+:mod:`iil_studio.discovery.mutation`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from itertools import chain
+
+import numpy as np
+
+from iil_studio.discovery.library import TokenLibrary
+from iil_studio.discovery.training_signal import cost_scale
+from iil_studio.symbolic.evaluate import BatchEvaluator
+from iil_studio.symbolic.operators import INVERSE_PAIRS, SANITISE_VALUE
+from iil_studio.symbolic.tree import Const, Op, Token, Tree, Var
+
+#: Trees up to this many tokens are all scored at the start.
+ENUMERATE_LENGTH = 3
+#: Operators whose arguments commute: a wrap needs to put the new argument on one side only.
+COMMUTATIVE = frozenset({"add", "mul", "min", "max", "dist", "and", "or", "equal_to"})
+#: ``smaller_than(a, b)`` is ``greater_than(b, a)``: wrapping in one of them on both sides covers both.
+MIRRORED = frozenset({"smaller_than"})
+#: Trees scored per evaluator call (bounds the (trees, samples) value matrix).
+CHUNK = 512
+#: Rows on which residual partners are matched.
+RESIDUAL_ROWS = 512
+#: Residual partners tried per operator when a tree is expanded.
+RESIDUAL_PARTNERS = 6
+
+
+def valid(tokens: Sequence[Token], lib: TokenLibrary) -> bool:
+    """Whether ``tokens`` (one complete tree) obey the generator's rules: known tokens,
+    within the length limits, no operator over constants only, no trivial inverse pair."""
+    if not lib.min_length <= len(tokens) <= lib.max_length:
+        return False
+    ids = lib.ids
+    if any(t not in ids for t in tokens):
+        return False
+    # Scan right to left: "only constants below" is known for each subtree as it closes.
+    stack: list[bool] = []
+    for tok in reversed(tokens):
+        if isinstance(tok, Op):
+            args = [stack.pop() for _ in range(tok.arity)]
+            if all(args):
+                return False
+            stack.append(False)
+        else:
+            stack.append(isinstance(tok, Const))
+    if stack[0]:
+        return False
+    for a, b in zip(tokens, tokens[1:]):
+        if isinstance(a, Op) and isinstance(b, Op) and a.arity == 1 and (a.name, b.name) in INVERSE_PAIRS:
+            return False
+    return True
+
+
+def enumerate_trees(lib: TokenLibrary, max_length: int = ENUMERATE_LENGTH) -> list[Tree]:
+    """Every valid tree of ``lib`` with at most ``max_length`` tokens."""
+    out: list[Tree] = []
+
+    def grow(prefix: list[Token], open_slots: int) -> None:
+        if open_slots == 0:
+            if valid(prefix, lib):
+                out.append(Tree.trusted(tuple(prefix)))
+            return
+        for tok in lib.tokens:
+            # Each open slot needs at least one more token.
+            if len(prefix) + 1 + open_slots - 1 + tok.arity <= max_length:
+                prefix.append(tok)
+                grow(prefix, open_slots - 1 + tok.arity)
+                prefix.pop()
+
+    grow([], 1)
+    return out
+
+
+def condition_trees(lib: TokenLibrary) -> list[Tree]:
+    """Conditions on one input against a constant, the vocabulary of reward trees, in the
+    forms that need more than :data:`ENUMERATE_LENGTH` tokens: ``is_positive(x ± c)``,
+    ``is_negative(x ± c)`` and ``greater_than`` / ``smaller_than`` of ``abs(x)`` or ``-x``
+    and ``c`` (only those the library can spell)."""
+    names = {t.name: t for t in lib.tokens if isinstance(t, Op)}
+    inputs = [t for t in lib.tokens if isinstance(t, Var)]
+    consts = [t for t in lib.tokens if isinstance(t, Const) and t.value != 0.0]
+    out: list[tuple[Token, ...]] = []
+    for x in inputs:
+        for c in consts:
+            for test in ("is_positive", "is_negative"):
+                for shift in ("add", "sub"):
+                    if test in names and shift in names:
+                        out.append((names[test], names[shift], x, c))
+            for cmp in ("greater_than", "smaller_than"):
+                for u in ("abs", "neg"):
+                    if cmp in names and u in names:
+                        out.append((names[cmp], names[u], x, c))
+    return [Tree.trusted(t) for t in out if valid(t, lib)]
+
+
+def _wrap_variants(lib: TokenLibrary) -> list[tuple[Op, bool]]:
+    """(binary operator, the new argument goes first) pairs that a wrap needs to try."""
+    out = []
+    for tok in lib.tokens:
+        if isinstance(tok, Op) and tok.arity == 2 and tok.name not in MIRRORED:
+            out.append((tok, False))
+            if tok.name not in COMMUTATIVE:
+                out.append((tok, True))
+    return out
+
+
+def neighbours(tree: Tree, lib: TokenLibrary, partners: Sequence[Tree]) -> Iterator[tuple[Token, ...]]:
+    """Token sequences one step from ``tree`` (not checked for validity; see :func:`valid`).
+
+    :param partners: small trees used as the other argument of a wrap and as replacements.
+    """
+    toks = tree.tokens
+    leaves = [(t,) for t in lib.tokens if t.arity == 0]
+    others = leaves + [p.tokens for p in partners]
+    unary = [t for t in lib.tokens if isinstance(t, Op) and t.arity == 1]
+    wraps = _wrap_variants(lib)
+    ternary = [t for t in lib.tokens if isinstance(t, Op) and t.arity == 3]
+    consts = [(t,) for t in lib.tokens if isinstance(t, Const)]
+    for i, tok in enumerate(toks):
+        end = tree.subtree_end(i)
+        head, sub, tail = toks[:i], toks[i:end], toks[end:]
+        for t in lib.tokens:  # point change
+            if t.arity == tok.arity and t != tok:
+                yield head + (t,) + toks[i + 1 :]
+        for op in unary:
+            yield head + (op,) + sub + tail
+        for op, first in wraps:
+            for other in others:
+                yield head + (op,) + ((*other, *sub) if first else (*sub, *other)) + tail
+        for op in ternary:
+            # if_then_else(sub, b, cond): keep sub where a kept tree holds, else a constant.
+            for b in consts:
+                for cond in partners:
+                    yield head + (op, *sub, *b, *cond.tokens) + tail
+        for p in partners:
+            yield head + p.tokens + tail
+        for j in range(i + 1, end):  # hoist a proper subtree into this position
+            yield head + toks[j : tree.subtree_end(j)] + tail
+
+
+@dataclass
+class _Kept:
+    """The best few trees of one length under one criterion."""
+
+    size: int
+    items: dict[str, tuple[float, Tree]] = field(default_factory=dict)
+
+    def offer(self, key: str, score: float, tree: Tree) -> None:
+        if key in self.items or (len(self.items) >= self.size and score <= self.floor):
+            return
+        if any(abs(score - s) < 1e-9 for s, _ in self.items.values()):
+            # The same score at the same length is almost always the same function
+            # (neg(x) and x under the shape criterion): keep the first, not both.
+            return
+        self.items[key] = (score, tree)
+        if len(self.items) > self.size:
+            worst = min(self.items, key=lambda k: self.items[k][0])
+            del self.items[worst]
+
+    @property
+    def floor(self) -> float:
+        return min(s for s, _ in self.items.values())
+
+
+class NeighbourhoodSearch:
+    """Kept trees per length and their neighbourhoods, scored on fixed fitting data.
+
+    :param lib: the (flat) library the trees come from.
+    :param X: the samples trees are scored on (a subsample of the fitting data: the scores
+        only rank trees; what is offered to the search is rescored on all of it).
+    :param cost: their cost.
+    :param enumerate_length: every tree up to this many tokens is scored first (0: none).
+    :param keep: trees kept per length and criterion.
+    :param partners: kept small trees used as wrap arguments and replacements.
+    :param partner_length: longest tree used as a partner.
+    :param expand_length: longest tree whose neighbourhood is expanded (longer trees are
+        the generator's and the genetic operators' business).
+    """
+
+    def __init__(self, lib: TokenLibrary, X: np.ndarray, cost: np.ndarray, enumerate_length: int = ENUMERATE_LENGTH,
+                 keep: int = 6, partners: int = 12, partner_length: int = 4, expand_length: int = 14) -> None:
+        self.lib = lib
+        self.evaluator = BatchEvaluator(X)
+        self.cost = np.asarray(cost, dtype=np.float64)
+        self.keep = keep
+        self.n_partners = partners
+        self.partner_length = partner_length
+        self.expand_length = expand_length
+        self.by_r: dict[int, _Kept] = {}
+        self.by_shape: dict[int, _Kept] = {}
+        self.expanded: set[str] = set()
+        self.seen: set[int] = set()
+        self.evaluations = 0
+        # Shortest first: one-token and two-token answers are found in the first iteration.
+        self._pending: list[Tree] = (sorted(enumerate_trees(lib, enumerate_length) + condition_trees(lib), key=len)
+                                     if enumerate_length > 0 else [])
+        self._first: list[Tree] = []
+        # The enumerated trees' values on a few rows: the pool that residual partners
+        # (see :meth:`_residual_partners`) are picked from.
+        self._rows = np.arange(0, len(self.cost), max(1, len(self.cost) // RESIDUAL_ROWS))[:RESIDUAL_ROWS]
+        values = (BatchEvaluator(X[self._rows]).evaluate(self._pending).values.astype(np.float64)
+                  if self._pending else np.zeros((0, len(self._rows))))
+        values[~np.isfinite(values)] = SANITISE_VALUE
+        # One tree per function (is_positive(x), sqrt(is_positive(x)), ... are one), so
+        # that the partners picked are different functions.
+        _, first = np.unique(np.round(values, 6), axis=0, return_index=True)
+        first.sort()
+        self._pool = [self._pending[i] for i in first]
+        self._pool_values = values[first]
+
+    def score(self, trees: Sequence[Tree]) -> tuple[np.ndarray, np.ndarray]:
+        """R and affine-rescaled R of each tree (chunked, so memory stays bounded)."""
+        r = np.empty(len(trees))
+        shape = np.empty(len(trees))
+        c = self.cost
+        c_c = c - c.mean()
+        c_norm = float(np.sqrt(c_c @ c_c))
+        scale = cost_scale(c)
+        for s in range(0, len(trees), CHUNK):
+            v = self.evaluator.evaluate(list(trees[s : s + CHUNK])).values.astype(np.float64)
+            # float32 values that overflowed the float32 range are inf here; score them as 0.
+            v[~np.isfinite(v)] = SANITISE_VALUE
+            diff = v - c[None, :]
+            r[s : s + len(v)] = 1.0 / (1.0 + np.sqrt(np.einsum("ij,ij->i", diff, diff) / c.size) / scale)
+            v_c = v - v.mean(axis=1, keepdims=True)
+            v_norm = np.sqrt(np.einsum("ij,ij->i", v_c, v_c))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                rho = np.where(v_norm > 1e-12, (v_c @ c_c) / (v_norm * max(c_norm, 1e-12)), 0.0)
+            rho = np.nan_to_num(np.clip(rho, -1.0, 1.0))
+            shape[s : s + len(v)] = 1.0 / (1.0 + np.sqrt(1.0 - rho * rho))
+        self.evaluations += len(trees)
+        return r, shape
+
+    def consider(self, trees: Sequence[Tree], r: np.ndarray, shape: np.ndarray, first: bool = False) -> None:
+        """Keep the best of ``trees`` per length under both criteria; with ``first``, their
+        neighbourhoods are expanded before any other (the search's current best)."""
+        for tree, ri, si in zip(trees, r, shape):
+            n = len(tree)
+            if n > self.expand_length:
+                continue
+            key = tree.prefix()
+            self.seen.add(hash(tree.tokens))
+            self.by_r.setdefault(n, _Kept(self.keep)).offer(key, float(ri), tree)
+            self.by_shape.setdefault(n, _Kept(self.keep)).offer(key, float(si), tree)
+            if first and key not in self.expanded:
+                self._first.append(tree)
+
+    def partners(self) -> list[Tree]:
+        """The best kept small trees (both criteria), best first."""
+        pool: dict[str, tuple[float, Tree]] = {}
+        for table in (self.by_r, self.by_shape):
+            for n, kept in table.items():
+                if n <= self.partner_length:
+                    for key, (s, t) in kept.items.items():
+                        if key not in pool or pool[key][0] < s:
+                            pool[key] = (s, t)
+        best = sorted(pool.values(), key=lambda v: -v[0])[: self.n_partners]
+        return [t for _, t in best]
+
+    def _next_to_expand(self) -> Tree | None:
+        """The next kept tree to expand: one marked ``first``, else the best unexpanded
+        tree of the shortest length that has one."""
+        while self._first:
+            tree = self._first.pop(0)
+            if tree.prefix() not in self.expanded:
+                return tree
+        for n in sorted(set(self.by_r) | set(self.by_shape)):
+            pool = {**self.by_shape.get(n, _Kept(0)).items, **self.by_r.get(n, _Kept(0)).items}
+            items = [(s, t) for k, (s, t) in pool.items() if k not in self.expanded]
+            if items:
+                return max(items, key=lambda v: v[0])[1]
+        return None
+
+    def step(self, budget: int) -> tuple[list[Tree], np.ndarray]:
+        """Score about ``budget`` new trees: the enumerated short trees first, then the
+        whole neighbourhood of one kept tree after another (a neighbourhood larger than
+        the budget carries over to the next call). Returns the new trees with their R
+        (empty once every kept tree has been expanded)."""
+        while len(self._pending) < budget:
+            tree = self._next_to_expand()
+            if tree is None:
+                break
+            self.expanded.add(tree.prefix())
+            self._pending.extend(self._neighbourhood(tree))
+        fresh, self._pending = self._pending[:budget], self._pending[budget:]
+        if not fresh:
+            return [], np.zeros(0)
+        r, shape = self.score(fresh)
+        self.consider(fresh, r, shape)
+        return fresh, r
+
+    def _residual_partners(self, tree: Tree) -> Iterator[tuple[Token, ...]]:
+        """``op(tree, g)`` for the pooled small trees g closest to what ``tree`` leaves
+        unexplained: ``c - x`` for add, ``x - c`` for sub, ``c / x`` for mul.
+
+        This is how sums and products of a term and a condition are found: for
+        ``0.5 * forward_velocity + is_negative(torso_angle + 0.1)``, expanding
+        ``0.5 * forward_velocity`` offers ``+ is_negative(torso_angle)``, one wrap from the answer.
+        """
+        if not len(self._pool):
+            return
+        x = self.evaluator.evaluate([tree]).values[0].astype(np.float64)[self._rows]
+        c = self.cost[self._rows]
+        ok = np.abs(x) > 1e-3
+        targets = {"add": (c - x, None), "sub": (x - c, None), "mul": (np.where(ok, c / np.where(ok, x, 1.0), 0.0), ok)}
+        ops = {t.name: t for t in self.lib.tokens if isinstance(t, Op) and t.name in targets}
+        for name, op in ops.items():
+            target, mask = targets[name]
+            diff = self._pool_values - target[None, :]
+            if mask is not None:
+                diff = diff[:, mask]
+            err = np.einsum("ij,ij->i", diff, diff)
+            for i in np.argsort(err)[:RESIDUAL_PARTNERS]:
+                yield (op, *tree.tokens, *self._pool[i].tokens)
+
+    def _neighbourhood(self, tree: Tree) -> list[Tree]:
+        """The valid neighbours of ``tree`` not scored or queued before (marked as seen);
+        residual partners first."""
+        out = []
+        for toks in chain(self._residual_partners(tree), neighbours(tree, self.lib, self.partners())):
+            h = hash(toks)
+            if h in self.seen:
+                continue
+            self.seen.add(h)
+            if valid(toks, self.lib):
+                out.append(Tree.trusted(toks))
+        return out
