@@ -8,8 +8,10 @@ is its own) and reports, per method:
   updates included), so ``ppo`` against ``iil-re`` is the cost of the symbolic reward and
   the explanations inside real training, in the same run;
 * ``peak_rss_mb`` — the process's peak resident memory, with the policy buffer at its full
-  capacity (``--buffer``, 10^6 transitions by default: the buffer is allocated up front, so
-  a short run already holds all of it).
+  capacity (``--buffer``, 10^6 transitions by default). The buffer is allocated up front
+  but its pages are only resident once written, so a short run does not hold all of it:
+  the peak of a full buffer needs a run of at least ``--buffer`` steps, e.g.
+  ``--methods iil-re --steps 1000000 --refit-every 50`` (Algorithm 2 with its refits).
 
 Prints a table and writes ``--json PATH``.
 """
@@ -25,14 +27,14 @@ import time
 from pathlib import Path
 
 
-def _one(env: str, method: str, steps: int, buffer: int, out: mp.Queue) -> None:
+def _one(env: str, method: str, steps: int, buffer: int, refit_every: int, out: mp.Queue) -> None:
     import torch
 
     from iil_studio.training.loop import Metrics, TrainConfig, TrainingLoop
 
     torch.set_num_threads(1)
     cfg = TrainConfig(env=env, method=method, steps=steps, buffer_size=buffer, discovery_seconds=10,
-                      refit_every=10_000, snapshot_every=10, checkpoint_every=0)
+                      refit_every=refit_every, snapshot_every=10, checkpoint_every=0)
     loop = TrainingLoop(cfg)
     marks: list[tuple[float, int]] = []
     loop.subscribe(lambda e: marks.append((time.perf_counter(), e.step)) if isinstance(e, Metrics) else None)
@@ -51,6 +53,9 @@ def main() -> None:
     ap.add_argument("--methods", default="ppo,iil-r,iil-re")
     ap.add_argument("--steps", type=int, default=20_480)
     ap.add_argument("--buffer", type=int, default=1_000_000)
+    ap.add_argument("--refit-every", type=int, default=10_000, metavar="H",
+                    help="epochs between refits (default 10000: none in a short run, so fps is the wrapper's cost; "
+                         "50 for Algorithm 2 as trained)")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     ctx = mp.get_context("spawn")
@@ -58,7 +63,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory():
         for method in args.methods.split(","):
             q = ctx.Queue()
-            p = ctx.Process(target=_one, args=(args.env, method, args.steps, args.buffer, q))
+            p = ctx.Process(target=_one, args=(args.env, method, args.steps, args.buffer, args.refit_every, q))
             p.start()
             rows.append(q.get())
             p.join()
@@ -70,8 +75,8 @@ def main() -> None:
               f"(buffer {r['buffer_mb']:.0f} MB)  {rel}")
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"env": args.env, "steps": args.steps, "buffer": args.buffer, "runs": rows},
-                                        indent=2))
+        args.json.write_text(json.dumps({"env": args.env, "steps": args.steps, "buffer": args.buffer,
+                                         "refit_every": args.refit_every, "runs": rows}, indent=2))
         print(f"wrote {args.json}")
 
 

@@ -13,11 +13,12 @@ those elites rarely lands on the short answer. Two systematic steps do:
   binary operator with a leaf or a kept small tree as the other argument, every
   replacement of a subtree by a kept small tree and every hoist.
 
-Trees are kept per length under two criteria: R itself, and R after the best affine
-rescaling, ``1 / (1 + sqrt(1 - ρ²))`` with ρ the correlation with the cost. The second keeps
-trees of the right shape and the wrong scale or offset (``abs(torso_angle)`` for the step
-above, ``forward_velocity`` for ``0.5 * forward_velocity``), which are one wrap away from
-the answer. This is the beam search of symbolic-regression practice (FFX, the brute-force
+Trees are kept per length under three criteria: R itself; R after the best affine
+rescaling, ``1 / (1 + sqrt(1 - ρ²))`` with ρ the correlation with the cost, which keeps trees
+of the right shape and the wrong scale or offset (``abs(torso_angle)`` for the step above,
+``forward_velocity`` for ``0.5 * forward_velocity``); and the same with rank correlation,
+which keeps trees that order the samples as the cost does (``-n2(forward_velocity)`` for
+``exp(-n2(forward_velocity))``). Such trees are one wrap away from the answer. This is the beam search of symbolic-regression practice (FFX, the brute-force
 stage of AI Feynman) run beside the generator; the generator is trained on what it finds
 through its replay memory, as with the genetic operators of
 :mod:`iil_studio.discovery.mutation`.
@@ -45,6 +46,12 @@ COMMUTATIVE = frozenset({"add", "mul", "min", "max", "dist", "and", "or", "equal
 MIRRORED = frozenset({"smaller_than"})
 #: Trees scored per evaluator call (bounds the (trees, samples) value matrix).
 CHUNK = 512
+#: What trees are kept for: R; R after the best affine map ``a x + b`` (the right shape at
+#: the wrong scale); R after the best monotone map (the right order: ``-n2(v)`` for
+#: ``exp(-n2(v))``, one wrap away).
+CRITERIA = ("r", "affine", "monotone")
+#: Rows on which ranks are compared for the monotone criterion.
+RANK_ROWS = 512
 #: Rows on which residual partners are matched.
 RESIDUAL_ROWS = 512
 #: Residual partners tried per operator when a tree is expanded.
@@ -117,6 +124,19 @@ def condition_trees(lib: TokenLibrary) -> list[Tree]:
                     if cmp in names and u in names:
                         out.append((names[cmp], names[u], x, c))
     return [Tree.trusted(t) for t in out if valid(t, lib)]
+
+
+def _standardise(v: np.ndarray) -> np.ndarray:
+    """Rows of ``v`` with mean 0 and mean square 1 (constant rows: 0)."""
+    v_c = v - v.mean(axis=1, keepdims=True)
+    sd = np.sqrt(np.mean(v_c * v_c, axis=1, keepdims=True))
+    return np.divide(v_c, sd, out=np.zeros_like(v_c), where=sd > 1e-12)
+
+
+def _fit_of(rho: np.ndarray) -> np.ndarray:
+    """R = 1 / (1 + NRMSE) of the best affine fit of a tree with correlation ``rho``."""
+    rho = np.clip(np.nan_to_num(rho), -1.0, 1.0)
+    return 1.0 / (1.0 + np.sqrt(1.0 - rho * rho))
 
 
 def _wrap_variants(lib: TokenLibrary) -> list[tuple[Op, bool]]:
@@ -212,8 +232,9 @@ class NeighbourhoodSearch:
         self.n_partners = partners
         self.partner_length = partner_length
         self.expand_length = expand_length
-        self.by_r: dict[int, _Kept] = {}
-        self.by_shape: dict[int, _Kept] = {}
+        #: Per criterion (:data:`CRITERIA`), the kept trees of each length.
+        self.kept: list[dict[int, _Kept]] = [{} for _ in CRITERIA]
+        self._rank_rows = min(len(self.cost), RANK_ROWS)
         self.expanded: set[str] = set()
         self.seen: set[int] = set()
         self.evaluations = 0
@@ -234,52 +255,51 @@ class NeighbourhoodSearch:
         self._pool = [self._pending[i] for i in first]
         self._pool_values = values[first]
 
-    def score(self, trees: Sequence[Tree]) -> tuple[np.ndarray, np.ndarray]:
-        """R and affine-rescaled R of each tree (chunked, so memory stays bounded)."""
-        r = np.empty(len(trees))
-        shape = np.empty(len(trees))
+    def score(self, trees: Sequence[Tree]) -> np.ndarray:
+        """(3, n) scores of each tree under :data:`CRITERIA`: R, R after the best affine
+        rescaling, and the same for ranks (chunked, so memory stays bounded)."""
+        out = np.empty((len(CRITERIA), len(trees)))
         c = self.cost
-        c_c = c - c.mean()
-        c_norm = float(np.sqrt(c_c @ c_c))
         scale = cost_scale(c)
+        c_rank = _standardise(np.argsort(np.argsort(c[: self._rank_rows]))[None, :].astype(np.float64))[0]
+        c_std = _standardise(c[None, :])[0]
         for s in range(0, len(trees), CHUNK):
             v = self.evaluator.evaluate(list(trees[s : s + CHUNK])).values.astype(np.float64)
             # float32 values that overflowed the float32 range are inf here; score them as 0.
             v[~np.isfinite(v)] = SANITISE_VALUE
             diff = v - c[None, :]
-            r[s : s + len(v)] = 1.0 / (1.0 + np.sqrt(np.einsum("ij,ij->i", diff, diff) / c.size) / scale)
-            v_c = v - v.mean(axis=1, keepdims=True)
-            v_norm = np.sqrt(np.einsum("ij,ij->i", v_c, v_c))
-            with np.errstate(invalid="ignore", divide="ignore"):
-                rho = np.where(v_norm > 1e-12, (v_c @ c_c) / (v_norm * max(c_norm, 1e-12)), 0.0)
-            rho = np.nan_to_num(np.clip(rho, -1.0, 1.0))
-            shape[s : s + len(v)] = 1.0 / (1.0 + np.sqrt(1.0 - rho * rho))
+            out[0, s : s + len(v)] = 1.0 / (1.0 + np.sqrt(np.einsum("ij,ij->i", diff, diff) / c.size) / scale)
+            out[1, s : s + len(v)] = _fit_of(_standardise(v) @ c_std / c.size)
+            ranks = np.argsort(np.argsort(v[:, : self._rank_rows], axis=1), axis=1).astype(np.float64)
+            out[2, s : s + len(v)] = _fit_of(_standardise(ranks) @ c_rank / c_rank.size)
         self.evaluations += len(trees)
-        return r, shape
+        return out
 
-    def consider(self, trees: Sequence[Tree], r: np.ndarray, shape: np.ndarray, first: bool = False) -> None:
-        """Keep the best of ``trees`` per length under both criteria; with ``first``, their
+    def consider(self, trees: Sequence[Tree], scores: np.ndarray, first: bool = False) -> None:
+        """Keep the best of ``trees`` per length under each criterion; with ``first``, their
         neighbourhoods are expanded before any other (the search's current best)."""
-        for tree, ri, si in zip(trees, r, shape):
+        for i, tree in enumerate(trees):
             n = len(tree)
             if n > self.expand_length:
                 continue
             key = tree.prefix()
             self.seen.add(hash(tree.tokens))
-            self.by_r.setdefault(n, _Kept(self.keep)).offer(key, float(ri), tree)
-            self.by_shape.setdefault(n, _Kept(self.keep)).offer(key, float(si), tree)
+            for table, score in zip(self.kept, scores[:, i]):
+                table.setdefault(n, _Kept(self.keep)).offer(key, float(score), tree)
             if first and key not in self.expanded:
                 self._first.append(tree)
 
-    def partners(self) -> list[Tree]:
-        """The best kept small trees (both criteria), best first."""
+    def _kept_at(self, n: int) -> dict[str, tuple[float, Tree]]:
         pool: dict[str, tuple[float, Tree]] = {}
-        for table in (self.by_r, self.by_shape):
-            for n, kept in table.items():
-                if n <= self.partner_length:
-                    for key, (s, t) in kept.items.items():
-                        if key not in pool or pool[key][0] < s:
-                            pool[key] = (s, t)
+        for table in self.kept:
+            for key, (s, t) in table.get(n, _Kept(0)).items.items():
+                if key not in pool or pool[key][0] < s:
+                    pool[key] = (s, t)
+        return pool
+
+    def partners(self) -> list[Tree]:
+        """The best kept small trees (all criteria), best first."""
+        pool = {k: v for n in range(1, self.partner_length + 1) for k, v in self._kept_at(n).items()}
         best = sorted(pool.values(), key=lambda v: -v[0])[: self.n_partners]
         return [t for _, t in best]
 
@@ -290,9 +310,8 @@ class NeighbourhoodSearch:
             tree = self._first.pop(0)
             if tree.prefix() not in self.expanded:
                 return tree
-        for n in sorted(set(self.by_r) | set(self.by_shape)):
-            pool = {**self.by_shape.get(n, _Kept(0)).items, **self.by_r.get(n, _Kept(0)).items}
-            items = [(s, t) for k, (s, t) in pool.items() if k not in self.expanded]
+        for n in sorted(set().union(*self.kept)):
+            items = [(s, t) for k, (s, t) in self._kept_at(n).items() if k not in self.expanded]
             if items:
                 return max(items, key=lambda v: v[0])[1]
         return None
@@ -311,9 +330,9 @@ class NeighbourhoodSearch:
         fresh, self._pending = self._pending[:budget], self._pending[budget:]
         if not fresh:
             return [], np.zeros(0)
-        r, shape = self.score(fresh)
-        self.consider(fresh, r, shape)
-        return fresh, r
+        scores = self.score(fresh)
+        self.consider(fresh, scores)
+        return fresh, scores[0]
 
     def _residual_partners(self, tree: Tree) -> Iterator[tuple[Token, ...]]:
         """``op(tree, g)`` for the pooled small trees g closest to what ``tree`` leaves

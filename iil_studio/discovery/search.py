@@ -579,7 +579,7 @@ class Discovery:
         # The search's best joins the kept trees, and its neighbourhood is searched next.
         best = as_tree(self.best)
         if len(best) <= ns.expand_length and best.prefix() not in ns.expanded:
-            ns.consider([best], *ns.score([best]), first=True)
+            ns.consider([best], ns.score([best]), first=True)
         if not trees:
             return -np.inf
         # Scores on the subsample rank; the few that may enter are rescored on all the data.
