@@ -377,6 +377,24 @@ def test_steps_to_reach_and_final_return():
     assert np.isnan(steps_to_reach(rows, 100.0))
 
 
+def test_mean_curve_averages_seeds_over_their_common_epochs():
+    from iil_studio.training.bench import mean_curve, summarise
+
+    def run(method, seed, values):
+        rows = [{"step": 1024 * (i + 1), "task_return": v} for i, v in enumerate(values)]
+        return {"env": "E", "method": method, "seed": seed, "metrics": rows, "seconds": 1.0,
+                "final_return": values[-1], "disagreement": None}
+
+    a, b = run("iil-r", 0, [0.0, 4.0, 8.0, 12.0]), run("iil-r", 1, [2.0, 6.0, 10.0])
+    assert [r["task_return"] for r in mean_curve([a, b])] == [1.0, 5.0, 9.0]
+    ppo = [run("ppo", 0, [0.0, 1.0, 2.0, 3.0, 4.0, 5.0])]
+    summary = summarise(ppo + [a, b])["E"]
+    # ppo's final return is 5 (its last 10 %: one epoch); the iil-r mean curve's 3-epoch
+    # average first reaches 5 at its third epoch, ppo's own never does.
+    assert summary["iil-r"]["mean_curve_steps_to_ppo_final"] == 3 * 1024
+    assert summary["ppo"]["mean_curve_steps_to_ppo_final"] is None
+
+
 def test_sparse_hopper_trains_with_the_shipped_demonstrations(tmp_path):
     cfg = TrainConfig(env="iil_studio/HopperSparse-v0", method="iil-r", steps=1024, refit_every=2, **FAST)
     loop = TrainingLoop(cfg, Session.create("hopper", cfg.to_dict(), tmp_path))

@@ -692,7 +692,10 @@ class Discovery:
         return {"flat": self.flat} if self.cfg.mode == "flat" else {"hi": self.hi, "lo": self.lo}
 
     def save_state(self, path: str | Path) -> None:
-        """Write everything needed to continue this search to ``path`` (a torch file)."""
+        """Write everything needed to continue this search to ``path`` (a torch file).
+
+        The neighbourhood search's kept trees are not saved: a resumed search enumerates
+        the short trees again (under a second) and rebuilds them from its best."""
         state = {
             "format": STATE_FORMAT,
             "version": STATE_VERSION,

@@ -5,8 +5,10 @@ session under ``OUT/sessions``, one after another (two cores do not run two PPO 
 faster than one after the other). Then it writes, in ``OUT``:
 
 * ``table.md`` — the shape of the paper's Table 2: per task and method the final task return
-  (mean of each run's last 10 % of epochs), mean ± std over seeds, the steps each method
-  needs to reach the final return of ``ppo`` (mean over seeds; "—" if it never does), and
+  (mean of each run's last 10 % of epochs), mean ± std over seeds, the step at which the
+  seed-mean learning curve (3-epoch average) first reaches ``ppo``'s mean final return
+  (and its ratio to ``ppo``'s own), the steps each run needs for it (mean over the seeds
+  that reach it; "—" if none does), and
   the learned tree's disagreement with the expert cost (share of |x − c| > 0.1);
 * ``curves-<task>.png`` — learning curves (task return against environment steps, mean over
   seeds with a band of ± one std);
@@ -29,7 +31,7 @@ import numpy as np
 
 from iil_studio.cli import positive_int
 
-__all__ = ["add_arguments", "run", "steps_to_reach", "summarise"]
+__all__ = ["add_arguments", "mean_curve", "run", "steps_to_reach", "summarise"]
 
 
 def _curve(rows: list[dict[str, Any]], key: str = "task_return") -> tuple[np.ndarray, np.ndarray]:
@@ -60,6 +62,17 @@ def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = 3) -
     return float(s[hit[0] + k - 1]) if hit.size else math.nan
 
 
+def mean_curve(runs: list[dict[str, Any]]) -> list[dict[str, float]]:
+    """The seed-mean learning curve of ``runs`` (one task and method) over the epochs all
+    of them have, as metric rows."""
+    curves = [_curve(r["metrics"]) for r in runs]
+    n = min((v.size for _, v in curves), default=0)
+    if n == 0:
+        return []
+    mean = np.mean([v[:n] for _, v in curves], axis=0)
+    return [{"step": float(a), "task_return": float(b)} for a, b in zip(curves[0][0][:n], mean)]
+
+
 def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
     """Per task and method: final return mean/std, steps to ppo's final return, disagreement."""
     out: dict[str, dict[str, dict[str, Any]]] = {}
@@ -73,7 +86,9 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
             finals = np.array([r["final_return"] for r in rs])
             reach = np.array([steps_to_reach(r["metrics"], target) for r in rs])
             dis = [r["disagreement"] for r in rs if r.get("disagreement") is not None]
+            mean_reach = steps_to_reach(mean_curve(rs), target)
             out[env][method] = {
+                "mean_curve_steps_to_ppo_final": mean_reach if math.isfinite(mean_reach) else None,
                 "final_mean": float(np.nanmean(finals)), "final_std": float(np.nanstd(finals)), "seeds": len(rs),
                 "steps_to_ppo_final": float(np.nanmean(reach)) if np.isfinite(reach).any() else None,
                 "reached_in": int(np.isfinite(reach).sum()),
@@ -84,13 +99,20 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
 
 
 def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
-    lines = ["| task | method | final return (mean ± std) | steps to PPO's final return | disagreement | seeds |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| task | method | final return (mean ± std) | seed-mean curve at PPO's final return | "
+             "steps to PPO's final return (per seed) | disagreement | seeds |",
+             "|---|---|---|---|---|---|---|"]
     for env, methods in summary.items():
+        ppo_reach = methods.get("ppo", {}).get("mean_curve_steps_to_ppo_final")
         for method, s in methods.items():
             reach = "—" if s["steps_to_ppo_final"] is None else f"{s['steps_to_ppo_final']:,.0f} ({s['reached_in']}/{s['seeds']})"
+            mean_reach = s.get("mean_curve_steps_to_ppo_final")
+            curve = "never" if mean_reach is None else f"{mean_reach:,.0f}"
+            if mean_reach is not None and ppo_reach and method != "ppo":
+                curve += f" ({mean_reach / ppo_reach:.2f} × PPO's)"
             dis = "—" if s["disagreement"] is None else f"{s['disagreement']:.1%}"
-            lines.append(f"| {env} | {method} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {reach} | {dis} | {s['seeds']} |")
+            lines.append(f"| {env} | {method} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {curve} | {reach} | {dis} "
+                         f"| {s['seeds']} |")
     return "\n".join(lines) + "\n"
 
 
