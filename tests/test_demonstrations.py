@@ -73,7 +73,7 @@ def test_teacher_training_keeps_its_best_policy():
 
     teacher = train_teacher("InvertedPendulum-v5", 4096, seed=0, progress_bar=False, eval_every=1024, eval_episodes=2)
     steps = [s for s, _ in teacher.evaluations]
-    assert steps[:4] == [1024, 2048, 3072, 4096] and len(steps) >= 5  # and once more at the end
+    assert steps == [1024, 2048, 3072, 4096]  # training ends on an evaluation: no second one
     best_step, best_return = max(teacher.evaluations, key=lambda e: e[1])
     assert teacher.selected_step == best_step
     # The evaluation episodes are seeded: the restored policy scores exactly the best return.

@@ -230,7 +230,8 @@ class _KeepBest(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        self._evaluate()
+        if not self.history or self.history[-1][0] != self.num_timesteps:
+            self._evaluate()
 
     def _evaluate(self) -> None:
         import copy
