@@ -17,8 +17,7 @@ import json
 import statistics
 from pathlib import Path
 
-from iil_studio.discovery import DiscoveryConfig, load_dataset
-from iil_studio.discovery.search import discover
+from iil_studio.discovery import DiscoveryConfig, discover, load_dataset
 from iil_studio.symbolic.text import to_infix
 from iil_studio.symbolic.tree import as_tree
 

@@ -43,6 +43,11 @@ def fast_config(**kw) -> TrainConfig:
     return TrainConfig(**{"env": PENDULUM, "method": "iil-re", "steps": 1024, "refit_every": 2, **FAST, **kw})
 
 
+def send_at(loop: TrainingLoop, step: int, command) -> None:
+    """Send ``command()`` to ``loop`` when it reports the metrics of ``step``."""
+    loop.subscribe(lambda e: loop.send(command()) if isinstance(e, Metrics) and e.step == step else None)
+
+
 class Log:
     """Collects a loop's events."""
 
@@ -172,12 +177,7 @@ def test_bad_swap_is_refused_and_changes_nothing(tmp_path):
     cfg = fast_config(method="iil-r", steps=512, refit_every=100)
     loop = TrainingLoop(cfg, Session.create("bad", cfg.to_dict(), tmp_path))
     log = Log(loop)
-
-    def on(event):
-        if isinstance(event, Metrics) and event.step == 256:
-            loop.send(SwapReward(parse("s0 + s40")))
-
-    loop.subscribe(on)
+    send_at(loop, 256, lambda: SwapReward(parse("s0 + s40")))
     loop.run()
     failed = log.of(CommandFailed)
     assert failed and "s40" in failed[0].message
@@ -331,12 +331,7 @@ def test_locking_a_non_constant_is_refused(tmp_path):
     cfg = fast_config(method="iil-r", steps=512, refit_every=100)
     loop = TrainingLoop(cfg, Session.create("badlock", cfg.to_dict(), tmp_path))
     log = Log(loop)
-
-    def on(event):
-        if isinstance(event, Metrics) and event.step == 256:
-            loop.send(SwapReward(loop.reward, locked=("hi/root",)))
-
-    loop.subscribe(on)
+    send_at(loop, 256, lambda: SwapReward(loop.reward, locked=("hi/root",)))
     loop.run()
     assert any("only constants can be locked" in f.message for f in log.of(CommandFailed))
 
