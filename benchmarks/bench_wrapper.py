@@ -25,7 +25,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=5000)
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--envs", default="InvertedPendulum-v5,Hopper-v5")
+    ap.add_argument("--envs", default="InvertedPendulum-v5,Hopper-v5,HalfCheetah-v5,Walker2d-v5,Ant-v5")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
     out = {}

@@ -206,3 +206,14 @@ def test_explanation_follows_a_swap_and_padding_is_cleared():
 def test_steps_per_second_measures_a_wrapped_env():
     rate = steps_per_second(_wrapped("pole_angle * 0.5", explanations=True), 200)
     assert rate > 100
+
+
+def test_action_or_observation_of_the_wrong_size_is_refused():
+    env = SymbolicRewardWrapper(_BrokenEnv(), parse("s0 + s2"), explanations=True)
+    env.reset(seed=0)
+    env.step(np.zeros(1, dtype=np.float32))
+    # The compiled step does not check bounds, so the wrapper must: nothing is written
+    # past the input row.
+    with pytest.raises(ValueError, match="do not match"):
+        env.step(np.zeros(3))
+    env.step([0.5])  # a list is taken as an array

@@ -141,6 +141,26 @@ def test_resume_continues_where_it_stopped(trained, tmp_path):
     assert all(v.version > before[-1]["reward_version"] for v in log.of(NewRewardVersion))
 
 
+def test_normalized_task_reward_is_rescaled_and_its_statistics_resume(tmp_path):
+    cfg = fast_config(method="iil-r", steps=768, normalize_reward=True)
+    session = Session.create("norm", cfg.to_dict(), tmp_path)
+    loop = TrainingLoop(cfg, session)
+    assert loop.run() == "done"
+    norm = loop.reward_normalizers[0]
+    assert len(loop.reward_normalizers) == cfg.n_envs and norm.return_rms.count > 768
+    # The agent sees r / sigma + beta * b; the recorded task return stays the true one
+    # (InvertedPendulum pays 1 a step but 0 for the step that ends an episode).
+    rows = [r for r in session.metrics() if r.get("task_return") is not None]
+    assert rows and all(r["task_return"] == pytest.approx(r["episode_length"] - 1) for r in rows)
+    # ... while the agent's return, r / sigma + beta * b, is on the normalised scale.
+    assert all(r["augmented_return"] < 0.6 * r["task_return"] for r in rows)
+    assert norm.return_rms.var > 1.0
+    state = json.loads((session.checkpoint / "state.json").read_text())["reward_statistics"][0]
+    resumed = TrainingLoop.resume(Session.open(session.folder), steps=1024)
+    assert resumed.reward_normalizers[0].return_rms.count == pytest.approx(state[2])
+    assert float(resumed.reward_normalizers[0].return_rms.var) == pytest.approx(state[1])
+
+
 def test_swap_mid_run_takes_effect_and_nonfinite_tree_is_guarded(tmp_path):
     cfg = fast_config(method="iil-r", steps=1024, refit_every=100)
     session = Session.create("swap", cfg.to_dict(), tmp_path)
@@ -361,6 +381,8 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
     assert main(args) == 0
     assert json.loads((out / "bench.json").read_text())["seconds"] < data["seconds"]
     assert main(["bench", "--envs", PENDULUM, "--methods", "magic", "--out", str(out)]) == 2
+    # Sessions of other settings are not passed off as this grid's.
+    assert main([*args, "--normalize-reward"]) == 2
 
 
 def test_steps_to_reach_and_final_return():

@@ -45,14 +45,14 @@ the statistics, and so is every explanation value. The final reward is checked a
 (a task environment may return NaN): a non-finite reward is replaced by 0, flagged in
 ``info["reward_guarded"]`` and counted in :attr:`SymbolicRewardWrapper.guarded_rewards`.
 
-**Cost.** Per step: one compiled tree evaluation, two copies into a preallocated input row,
-scalar arithmetic for the statistics and, with explanations, one compiled call that stores
-``e_t`` and builds the new observation (a new array, since callers may keep the
-observations they are given). On the project's 2-core machine, under load, with a tree of
-40 tokens, that measured about 19 µs a step for the bonus and 28 µs with explanations:
-+8 % and +12 % over Hopper-v5's 245 µs step, +31 % and +44 % over InvertedPendulum-v5's
-61 µs. Most of it is the fixed cost of calling into compiled code right after a MuJoCo
-step (about 4 µs for an empty numba function there), so it does not grow with the tree.
+**Cost.** Per step, one compiled call stores ``a_t`` beside ``s_t`` in a preallocated input
+row, evaluates the tree, stores ``s_{t+1}`` for the next step and, with explanations, stores
+``e_t`` and builds the new observation (a new array, since callers may keep the observations
+they are given); then scalar arithmetic for the statistics. Without a tree the same call runs
+the constant tree 0. It is one call, not an evaluation and a second call for the
+explanation, because the fixed cost of calling compiled code from Python right after a
+MuJoCo step (numba's argument dispatch, on cold caches) is most of the wrapper's cost and
+does not grow with the tree; the README gives the measured figures per task.
 :func:`steps_per_second` measures it.
 """
 
@@ -69,9 +69,9 @@ from gymnasium import spaces
 from numba import njit
 
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.evaluate import StepEvaluator, compile_step
+from iil_studio.symbolic.evaluate import StepEvaluator, compile_step, step_kernel
 from iil_studio.symbolic.explain import explanation_indices, explanation_size
-from iil_studio.symbolic.tree import Reward
+from iil_studio.symbolic.tree import Const, Reward, Tree
 
 __all__ = [
     "DEFAULT_BETA",
@@ -201,14 +201,13 @@ class SymbolicRewardWrapper(gym.Wrapper):
         self._head = window - 1
         self._window = window
         self._zero_window = np.zeros(window * size, dtype=obs_space.dtype)
-        # Views into the tree's input row, made once: writing through them each step costs
-        # less than slicing.
         self._x_obs = self._x[: self._obs_dim]
-        self._x_act = self._x[self._obs_dim :]
 
+        # Without a tree the wrapper runs the constant tree 0 with no explanation slots:
+        # b = 0, an all-padding explanation, and the same compiled step as with a tree.
+        self._no_tree = compile_step(Tree((Const(0.0),)))
         self._evaluator: StepEvaluator | None = None
-        # Without a tree the explanation is all padding: no index reads these values.
-        self._no_values = np.zeros(1, dtype=np.float64)
+        self._kernel_args = self._no_tree.kernel_args
         self._explain_idx = np.zeros(0, dtype=np.int64)
         self.version = 0
         self.reward: Reward | None = None
@@ -238,6 +237,7 @@ class SymbolicRewardWrapper(gym.Wrapper):
                 )
             idx = np.asarray(explanation_indices(evaluator.tree, self.depth), dtype=np.int64)
         self._evaluator = evaluator
+        self._kernel_args = (evaluator or self._no_tree).kernel_args
         self._explain_idx = idx
         self.reward = reward
         self.version = int(version)
@@ -294,29 +294,26 @@ class SymbolicRewardWrapper(gym.Wrapper):
         ``reward_version``, ``symbolic_nonfinite`` (values the evaluator sanitised) and
         ``reward_guarded`` (the final reward was non-finite and replaced by 0).
         """
-        self._x_act[...] = action
-        evaluator = self._evaluator
-        if evaluator is None:
-            b = 0.0
-            nonfinite = 0
-        else:
-            b = evaluator(self._x)
-            nonfinite = evaluator.nonfinite
-            self.nonfinite_values += nonfinite
-
         obs, task_reward, terminated, truncated, info = self.env.step(action)
-        task_reward = float(task_reward)
+        act = action
+        if type(act) is not np.ndarray or act.ndim != 1:
+            act = np.asarray(action, dtype=np.float64).reshape(-1)
+        # One compiled call per step (numba's argument dispatch is most of the cost): it
+        # stores a_t beside s_t in the input row, evaluates b(s_t, a_t), stores s_{t+1} for
+        # the next step and, with explanations, pushes e_t and builds the observation.
+        prog, cv, vals, params = self._kernel_args
         if self.explanations:
             head = self._head + 1
             if head == self._window:
                 head = 0
             self._head = head
-            # One compiled call stores s_{t+1} for the next bonus, e_t in the ring and
-            # builds the observation: the numpy calls it replaces (np.clip alone) cost more.
-            values = self._no_values if evaluator is None else evaluator.last_values
-            obs = _push_explanation(obs, values, self._explain_idx, self.value_bound, self._ring, head, self._x)
+            b, obs = _bonus_explained(prog, cv, vals, params, self._x, act, obs, self._explain_idx,
+                                      self.value_bound, self._ring, head)
         else:
-            self._x_obs[...] = obs
+            b = _bonus(prog, cv, vals, params, self._x, act, obs)
+        nonfinite = int(vals[-1])
+        self.nonfinite_values += nonfinite
+        task_reward = float(task_reward)
 
         # Conditional expressions and one tuple of statistics, not min/max and attributes:
         # this arithmetic runs every step, and that form takes a third of the time.
@@ -352,27 +349,40 @@ class SymbolicRewardWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-@njit(cache=True)
-def _push_explanation(
-    obs: np.ndarray, values: np.ndarray, idx: np.ndarray, bound: float, ring: np.ndarray, head: int, x: np.ndarray
-) -> np.ndarray:
-    """Store ``obs`` in the tree's input row ``x``, the explanation ``clip(values[idx])``
-    (zero-padded) in ``ring[head]``, and return ``concat(obs, window)``, the window in time
-    order (``ring[head]`` last)."""
+@njit(cache=True, error_model="numpy", nogil=True)
+def _bonus(prog, cv, vals, params, x, act, obs) -> float:
+    """``b(s_t, a_t)`` with ``s_t`` already in ``x``: store ``act`` after it, evaluate, then
+    store ``obs`` (``s_{t+1}``) for the next step."""
     n = obs.shape[0]
-    window, size = ring.shape
+    if n + act.shape[0] != x.shape[0]:
+        # Compiled code does not check bounds: a wrong shape must stop here.
+        raise ValueError("observation and action do not match the wrapper's spaces")
+    for j in range(act.shape[0]):
+        x[n + j] = act[j]
+    b = step_kernel(prog, cv, x, vals, params)
     for i in range(n):
         x[i] = obs[i]
+    return b
+
+
+@njit(cache=True, error_model="numpy", nogil=True)
+def _bonus_explained(prog, cv, vals, params, x, act, obs, idx, bound, ring, head):
+    """:func:`_bonus`, then the explanation ``e_t = clip(values[idx])`` (zero-padded) into
+    ``ring[head]``; returns ``(b, concat(obs, window))``, the window in time order
+    (``ring[head]`` last)."""
+    b = _bonus(prog, cv, vals, params, x, act, obs)
+    n = obs.shape[0]
+    window, size = ring.shape
     row = ring[head]
     row[:] = 0.0
     for j in range(idx.shape[0]):
-        row[j] = min(max(values[idx[j]], -bound), bound)
+        row[j] = min(max(vals[idx[j]], -bound), bound)
     out = np.empty(n + window * size, dtype=obs.dtype)
     out[:n] = obs
     for i in range(window):
         start = n + i * size
         out[start : start + size] = ring[(head + 1 + i) % window]
-    return out
+    return b, out
 
 
 def steps_per_second(env: gym.Env, n: int, seed: int = 0) -> float:

@@ -87,6 +87,7 @@ __all__ = [
     "evaluate_naive",
     "node_values_naive",
     "sanitise_inputs",
+    "step_kernel",
 ]
 
 # -- op codes -------------------------------------------------------------------------------
@@ -609,7 +610,7 @@ def _batch_kernel(t, n_threads, xs, in_cols, cvals, prog, out_rows, P, n_regs, c
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _step_kernel(prog, cv, x, vals, P):
+def step_kernel(prog, cv, x, vals, P):
     """Evaluate one pre-order program on one sample; ``vals[i]`` gets node ``i``'s value and
     ``vals[n]`` the number of values sanitised. Children come after their parent in
     pre-order, so a reverse sweep has every argument ready."""
@@ -1284,7 +1285,9 @@ class StepEvaluator:
         self._vals = np.zeros(n + 1, dtype=np.float64)
         self._last = self._vals[:-1]
         self._last.flags.writeable = False
-        self._params = _params(np.dtype(np.float64))
+        # An array, not the batch kernels' tuple: numba unboxes one array faster than a
+        # tuple of eight floats, and this call runs every environment step.
+        self._params = np.array(_params(np.dtype(np.float64)), dtype=np.float64)
         used = self.tree.variables()
         #: Fewest inputs a sample must have.
         self.n_inputs = max(used) + 1 if used else 0
@@ -1303,7 +1306,7 @@ class StepEvaluator:
         :param x: the inputs (q,) of one sample (obs then act).
         :return: the reward (finite).
         """
-        return _step_kernel(self._prog, self._cv, self._x(x), self._vals, self._params)
+        return step_kernel(self._prog, self._cv, self._x(x), self._vals, self._params)
 
     def node_values(self, x: np.ndarray, indices: Sequence[int] | np.ndarray | None = None) -> np.ndarray:
         """Every node's value for one sample, in pre-order.
@@ -1313,7 +1316,7 @@ class StepEvaluator:
         :return: float64 (len(indices),), entry ``j`` for ``tree.tokens[indices[j]]``; a new
             array.
         """
-        _step_kernel(self._prog, self._cv, self._x(x), self._vals, self._params)
+        step_kernel(self._prog, self._cv, self._x(x), self._vals, self._params)
         if indices is None:
             return self._vals[:-1].copy()
         idx = np.asarray(indices, dtype=np.int64)
@@ -1331,6 +1334,13 @@ class StepEvaluator:
     def nonfinite(self) -> int:
         """Values sanitised during the last call."""
         return int(self._vals[-1])
+
+    @property
+    def kernel_args(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """``(program, constants, values, params)``: the arguments that
+        :func:`step_kernel` takes beside the sample, for compiled callers that fuse the
+        evaluation into their own per-step kernel (one dispatch instead of two)."""
+        return self._prog, self._cv, self._vals, self._params
 
 
 def compile_step(reward: Reward) -> StepEvaluator:

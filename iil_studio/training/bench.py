@@ -151,6 +151,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refit-every", type=positive_int, default=50, metavar="H", help="epochs between refits (default 50)")
     p.add_argument("--discovery-seconds", type=float, default=30.0, metavar="S", help="first discovery budget (default 30)")
     p.add_argument("--refit-seconds", type=float, default=10.0, metavar="S", help="refit discovery budget (default 10)")
+    p.add_argument("--normalize-reward", action="store_true",
+                   help="every method: the task reward divided by the running std of its returns")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 
@@ -174,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
-                           snapshot_every=0, checkpoint_every=0)
+                           normalize_reward=args.normalize_reward, snapshot_every=0, checkpoint_every=0)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"
     root.mkdir(parents=True, exist_ok=True)
@@ -184,6 +186,12 @@ def run(args: argparse.Namespace) -> int:
         name = f"{cfg.env.split('/')[-1]}-{cfg.method}-s{cfg.seed}-{cfg.steps}"
         console.print(f"[{i}/{len(configs)}] {cfg.env} {cfg.method} seed {cfg.seed}")
         t0 = time.perf_counter()
+        if Session.exists(name, root) and (stored := Session.open(name, root).config) != cfg.to_dict():
+            from iil_studio.cli import UserError
+
+            k = sorted(k for k in cfg.to_dict() if stored.get(k) != cfg.to_dict()[k])[0]
+            raise UserError(f"{root / name} was run with {k}={stored.get(k)!r}, this grid asks for "
+                            f"{cfg.to_dict()[k]!r}; give the grid another --out")
         if Session.exists(name, root) and Session.open(name, root).data.get("status") == "done":
             session = Session.open(name, root)
             seconds = float(session.data.get("bench_seconds", 0.0))

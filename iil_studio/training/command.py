@@ -42,6 +42,8 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--refit-seconds", type=float, default=None, metavar="S",
                    help=f"budget of each refit's discovery (default {d.refit_seconds:g})")
     p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical")
+    p.add_argument("--normalize-reward", action="store_true",
+                   help="divide the task reward by the running std of its returns before the bonus is added")
     p.add_argument("--demonstrations", type=Path, default=None, metavar="NPZ",
                    help="expert demonstrations (default: the bundled ones for the task)")
     p.add_argument("--session", default=None, metavar="NAME", help="session name (new: created; existing: resumed)")
@@ -59,6 +61,8 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
             out[name] = v
     if getattr(args, "flat", False):
         out["discovery_mode"] = "flat"
+    if getattr(args, "normalize_reward", False):
+        out["normalize_reward"] = True
     if getattr(args, "demonstrations", None) is not None:
         out["demonstrations"] = str(args.demonstrations)
     return out

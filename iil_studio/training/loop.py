@@ -46,6 +46,7 @@ from typing import Any, Literal
 
 import numpy as np
 import torch
+from gymnasium.wrappers import NormalizeReward
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -107,6 +108,11 @@ class TrainConfig:
     :param algo: ``"ppo"``, ``"a2c"`` or ``"trpo"``.
     :param n_envs: environments stepped together (``DummyVecEnv``).
     :param beta: weight of the symbolic bonus (0.3).
+    :param normalize_reward: divide the task reward by a running estimate of the standard
+        deviation of its discounted returns (Gymnasium's ``NormalizeReward``, under every
+        method's reward wrapper) before ``beta * b`` or ``c`` is added. Off by default, as
+        in the paper, which normalises observations and the bonus only; see the README's
+        bench section for what it changes.
     :param refit_every: H, epochs between refits of stages 1 and 2 (50).
     :param epoch_steps: environment steps that count as one epoch (one PPO rollout).
     :param warmup_steps: steps of the initial policy that fill the policy buffer first.
@@ -131,6 +137,7 @@ class TrainConfig:
     algo: Literal["ppo", "a2c", "trpo"] = "ppo"
     n_envs: int = 1
     beta: float = DEFAULT_BETA
+    normalize_reward: bool = False
     refit_every: int = 50
     epoch_steps: int = 1024
     warmup_steps: int = 4096
@@ -187,6 +194,20 @@ class TrainConfig:
         """The method needs demonstrations and a discriminator."""
         m = METHODS[self.method]
         return m.tree_source is not None or m.gail_reward
+
+
+def _normalizer_state(n: NormalizeReward) -> list[float]:
+    """A ``NormalizeReward``'s statistics (mean, variance, count, running return), for checkpoints."""
+    rms = n.return_rms
+    return [float(rms.mean), float(rms.var), float(rms.count), float(np.asarray(n.discounted_reward).ravel()[0])]
+
+
+def _set_normalizer_state(n: NormalizeReward, stats: list[float]) -> None:
+    values = [float(v) for v in stats]
+    if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[1] < 0 or values[2] <= 0:
+        raise TrainingError(f"invalid reward normaliser statistics in the checkpoint: {stats!r}")
+    n.return_rms.mean, n.return_rms.var, n.return_rms.count = np.float64(values[0]), np.float64(values[1]), values[2]
+    n.discounted_reward = np.array([values[3]])
 
 
 # -- events ------------------------------------------------------------------------------------
@@ -391,11 +412,16 @@ class TrainingLoop:
         rec = RolloutRecorder(make_env(cfg.env), cfg.env, keep_poses=i == 0)
         self.recorders.append(rec)
         top: Any = rec
+        if cfg.normalize_reward:
+            # Below the bonus: only the task reward is rescaled, and the bonus keeps its
+            # own normalisation, so beta weighs two signals of comparable scale.
+            top = NormalizeReward(rec, gamma=0.99)  # the agents' discount, as for the bonus
+            self.reward_normalizers.append(top)
         if self.method.needs_tree:
-            top = SymbolicRewardWrapper(rec, None, **self.method.wrapper_kwargs(cfg.beta))
+            top = SymbolicRewardWrapper(top, None, **self.method.wrapper_kwargs(cfg.beta))
             self.reward_wrappers.append(top)
         elif self.method.gail_reward:
-            top = GailRewardWrapper(rec)
+            top = GailRewardWrapper(top)
             self.gail_wrappers.append(top)
         return Monitor(top)
 
@@ -404,6 +430,7 @@ class TrainingLoop:
         self.recorders: list[RolloutRecorder] = []
         self.reward_wrappers: list[SymbolicRewardWrapper] = []
         self.gail_wrappers: list[GailRewardWrapper] = []
+        self.reward_normalizers: list[NormalizeReward] = []
         envs = [self._make_env(i) for i in range(cfg.n_envs)]
         venv = DummyVecEnv([lambda e=e: e for e in envs])
         overrides: dict[str, Any] = {}
@@ -810,6 +837,7 @@ class TrainingLoop:
             "next_metrics": self._next_metrics, "next_snapshot": self._next_snapshot,
             "next_checkpoint": self._next_checkpoint, "locks": [list(k) for k in self.locks],
             "bonus_statistics": [w.get_statistics() for w in self.reward_wrappers],
+            "reward_statistics": [_normalizer_state(n) for n in self.reward_normalizers],
             "episodes": [r.episodes for r in self.recorders],
         }
         (tmp / "state.json").write_text(json.dumps(state, indent=2))
@@ -835,6 +863,8 @@ class TrainingLoop:
                 self.buffer.load_state_dict({k: z[k] for k in z.files})
         for w, stats in zip(self.reward_wrappers, state.get("bonus_statistics", [])):
             w.set_statistics(stats)
+        for n, stats in zip(self.reward_normalizers, state.get("reward_statistics", [])):
+            _set_normalizer_state(n, stats)
         self._epoch = int(state["epoch"])
         self._next_refit = int(state["next_refit"])
         self._next_metrics = int(state["next_metrics"])
