@@ -26,6 +26,7 @@ through its replay memory, as with the genetic operators of
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from itertools import chain
@@ -133,6 +134,15 @@ def _standardise(v: np.ndarray) -> np.ndarray:
     return np.divide(v_c, sd, out=np.zeros_like(v_c), where=sd > 1e-12)
 
 
+def _ranks(v: np.ndarray) -> np.ndarray:
+    """The rank of each entry within its row (ties broken by position), float64: one sort
+    and a scatter rather than argsort twice."""
+    order = np.argsort(v, axis=1)
+    ranks = np.empty(v.shape, dtype=np.float64)
+    np.put_along_axis(ranks, order, np.broadcast_to(np.arange(v.shape[1], dtype=np.float64), v.shape), axis=1)
+    return ranks
+
+
 def _fit_of(rho: np.ndarray) -> np.ndarray:
     """R = 1 / (1 + NRMSE) of the best affine fit of a tree with correlation ``rho``."""
     rho = np.clip(np.nan_to_num(rho), -1.0, 1.0)
@@ -190,9 +200,15 @@ class _Kept:
 
     size: int
     items: dict[str, tuple[float, Tree]] = field(default_factory=dict)
+    #: The worst kept score (-inf while empty).
+    floor: float = -math.inf
+
+    def beaten(self, score: float) -> bool:
+        """``score`` cannot enter: the table is full and it is no better than the worst."""
+        return len(self.items) >= self.size and score <= self.floor
 
     def offer(self, key: str, score: float, tree: Tree) -> None:
-        if key in self.items or (len(self.items) >= self.size and score <= self.floor):
+        if key in self.items or self.beaten(score):
             return
         if any(abs(score - s) < 1e-9 for s, _ in self.items.values()):
             # The same score at the same length is almost always the same function
@@ -202,10 +218,8 @@ class _Kept:
         if len(self.items) > self.size:
             worst = min(self.items, key=lambda k: self.items[k][0])
             del self.items[worst]
-
-    @property
-    def floor(self) -> float:
-        return min(s for s, _ in self.items.values())
+        # Kept up to date here: beaten() asks for it for every scored tree.
+        self.floor = min(s for s, _ in self.items.values())
 
 
 class NeighbourhoodSearch:
@@ -242,6 +256,7 @@ class NeighbourhoodSearch:
         self._pending: list[Tree] = (sorted(enumerate_trees(lib, enumerate_length) + condition_trees(lib), key=len)
                                      if enumerate_length > 0 else [])
         self._first: list[Tree] = []
+        self.seen.update(hash(t.tokens) for t in self._pending)
         # The enumerated trees' values on a few rows: the pool that residual partners
         # (see :meth:`_residual_partners`) are picked from.
         self._rows = np.arange(0, len(self.cost), max(1, len(self.cost) // RESIDUAL_ROWS))[:RESIDUAL_ROWS]
@@ -254,6 +269,10 @@ class NeighbourhoodSearch:
         first.sort()
         self._pool = [self._pending[i] for i in first]
         self._pool_values = values[first]
+        # |g - t|^2 = |g|^2 - 2 g.t + |t|^2: matrix-vector products instead of a pool-sized
+        # difference array per target (the squares are kept for the masked mul target).
+        self._pool_squares = self._pool_values * self._pool_values
+        self._pool_norms = self._pool_squares.sum(axis=1)
 
     def score(self, trees: Sequence[Tree]) -> np.ndarray:
         """(3, n) scores of each tree under :data:`CRITERIA`: R, R after the best affine
@@ -261,7 +280,7 @@ class NeighbourhoodSearch:
         out = np.empty((len(CRITERIA), len(trees)))
         c = self.cost
         scale = cost_scale(c)
-        c_rank = _standardise(np.argsort(np.argsort(c[: self._rank_rows]))[None, :].astype(np.float64))[0]
+        c_rank = _standardise(_ranks(c[None, : self._rank_rows]))[0]
         c_std = _standardise(c[None, :])[0]
         for s in range(0, len(trees), CHUNK):
             v = self.evaluator.evaluate(list(trees[s : s + CHUNK])).values.astype(np.float64)
@@ -270,23 +289,29 @@ class NeighbourhoodSearch:
             diff = v - c[None, :]
             out[0, s : s + len(v)] = 1.0 / (1.0 + np.sqrt(np.einsum("ij,ij->i", diff, diff) / c.size) / scale)
             out[1, s : s + len(v)] = _fit_of(_standardise(v) @ c_std / c.size)
-            ranks = np.argsort(np.argsort(v[:, : self._rank_rows], axis=1), axis=1).astype(np.float64)
+            ranks = _ranks(v[:, : self._rank_rows])
             out[2, s : s + len(v)] = _fit_of(_standardise(ranks) @ c_rank / c_rank.size)
         self.evaluations += len(trees)
         return out
 
-    def consider(self, trees: Sequence[Tree], scores: np.ndarray, first: bool = False) -> None:
+    def consider(self, trees: Sequence[Tree], scores: np.ndarray, first: bool = False, seen: bool = False) -> None:
         """Keep the best of ``trees`` per length under each criterion; with ``first``, their
-        neighbourhoods are expanded before any other (the search's current best)."""
+        neighbourhoods are expanded before any other (the search's current best); with
+        ``seen``, the trees are already marked as seen (hashing them again costs)."""
         for i, tree in enumerate(trees):
             n = len(tree)
             if n > self.expand_length:
                 continue
-            key = tree.prefix()
-            self.seen.add(hash(tree.tokens))
-            for table, score in zip(self.kept, scores[:, i]):
-                table.setdefault(n, _Kept(self.keep)).offer(key, float(score), tree)
-            if first and key not in self.expanded:
+            if not seen:
+                self.seen.add(hash(tree.tokens))
+            for table, score in zip(self.kept, scores[:, i].tolist()):
+                kept = table.get(n)
+                if kept is None:
+                    kept = table[n] = _Kept(self.keep)
+                elif kept.beaten(score):
+                    continue  # most trees: skip building their key
+                kept.offer(tree.prefix(), score, tree)
+            if first and tree.prefix() not in self.expanded:
                 self._first.append(tree)
 
     def _kept_at(self, n: int) -> dict[str, tuple[float, Tree]]:
@@ -331,7 +356,7 @@ class NeighbourhoodSearch:
         if not fresh:
             return [], np.zeros(0)
         scores = self.score(fresh)
-        self.consider(fresh, scores)
+        self.consider(fresh, scores, seen=True)
         return fresh, scores[0]
 
     def _residual_partners(self, tree: Tree) -> Iterator[tuple[Token, ...]]:
@@ -351,11 +376,14 @@ class NeighbourhoodSearch:
         ops = {t.name: t for t in self.lib.tokens if isinstance(t, Op) and t.name in targets}
         for name, op in ops.items():
             target, mask = targets[name]
-            diff = self._pool_values - target[None, :]
-            if mask is not None:
-                diff = diff[:, mask]
-            err = np.einsum("ij,ij->i", diff, diff)
-            for i in np.argsort(err)[:RESIDUAL_PARTNERS]:
+            if mask is None:
+                err = self._pool_norms - 2.0 * (self._pool_values @ target)
+            else:
+                m = mask.astype(np.float64)
+                err = self._pool_squares @ m - 2.0 * (self._pool_values @ (target * m))
+            k = min(RESIDUAL_PARTNERS, err.size)
+            best = np.argpartition(err, k - 1)[:k]
+            for i in best[np.argsort(err[best])]:
                 yield (op, *tree.tokens, *self._pool[i].tokens)
 
     def _neighbourhood(self, tree: Tree) -> list[Tree]:

@@ -148,6 +148,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--methods", default="ppo,iil-r,iil-re", help="comma-separated methods")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     p.add_argument("--steps", type=positive_int, default=100_000, metavar="N", help="steps per run (default 1e5)")
+    p.add_argument("--beta", type=float, default=0.3, metavar="B", help="weight of the symbolic bonus (default 0.3)")
     p.add_argument("--refit-every", type=positive_int, default=50, metavar="H", help="epochs between refits (default 50)")
     p.add_argument("--discovery-seconds", type=float, default=30.0, metavar="S", help="first discovery budget (default 30)")
     p.add_argument("--refit-seconds", type=float, default=10.0, metavar="S", help="refit discovery budget (default 10)")
@@ -174,7 +175,7 @@ def run(args: argparse.Namespace) -> int:
         from iil_studio.cli import UserError
 
         raise UserError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
-    configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, refit_every=args.refit_every,
+    configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            normalize_reward=args.normalize_reward, snapshot_every=0, checkpoint_every=0)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run

@@ -35,6 +35,8 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default 0)")
     p.add_argument("--algo", choices=list(ALGORITHMS), default=None, help="RL algorithm (default ppo)")
     p.add_argument("--n-envs", type=positive_int, default=None, metavar="K", help="environments stepped together (default 1)")
+    p.add_argument("--beta", type=float, default=None, metavar="B",
+                   help=f"weight of the symbolic bonus (default {d.beta:g})")
     p.add_argument("--refit-every", type=positive_int, default=None, metavar="H",
                    help=f"epochs between refits of the expert cost and the tree (default {d.refit_every})")
     p.add_argument("--discovery-seconds", type=float, default=None, metavar="S",
@@ -54,7 +56,7 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
 def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
-    for name in ("env", "method", "steps", "seed", "algo", "n_envs", "refit_every", "discovery_seconds",
+    for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "refit_every", "discovery_seconds",
                  "refit_seconds"):
         v = getattr(args, name, None)
         if v is not None:
