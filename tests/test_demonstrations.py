@@ -68,6 +68,19 @@ def test_bundled_hopper_teacher_hops(tmp_path, capsys):
     assert meta["steps_trained"] == shipped["steps_trained"]
 
 
+@pytest.mark.parametrize(("env", "at_least"), [("Hopper-v5", 3000), ("HalfCheetah-v5", 5000), ("Walker2d-v5", 3500)])
+def test_shipped_locomotion_demonstrations_are_expert_and_match_their_task(env, at_least):
+    from iil_studio.demonstrations import bundled_teacher
+    from iil_studio.tasks import task_inputs
+
+    demos = load_demonstrations(bundled_demonstrations(env))
+    assert demos.n == 10_000 and demos.metadata["teacher_mean_return"] > at_least
+    assert demos.obs.shape[1] + demos.act.shape[1] == task_inputs(env).size
+    assert list(demos.metadata["obs_names"]) + list(demos.metadata["act_names"]) == list(task_inputs(env).names)
+    teacher = bundled_teacher(env)
+    assert teacher.with_name(f"{env}-teacher-vecnormalize.pkl").is_file()
+
+
 def test_teacher_training_keeps_its_best_policy():
     from iil_studio.demonstrations.teacher import evaluate_teacher, train_teacher
 

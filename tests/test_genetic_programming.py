@@ -130,7 +130,8 @@ def test_random_programs_convert_to_trees_with_the_same_values():
 
 def test_fit_recovers_a_planted_sum_and_the_tree_matches_predict():
     ds = planted(lambda X: X[:, 0] + X[:, 1])
-    res = fit_genetic_program(ds, 3.0, seed=0)
+    # Generations, not seconds, bound it: a time budget recovers less on a loaded machine.
+    res = fit_genetic_program(ds, 120.0, seed=0, max_generations=5)
     assert isinstance(res, GeneticProgramResult)
     assert res.generations >= 1 and res.seed == 0
     assert res.metrics.r > 0.99 and res.metrics.n == ds.n

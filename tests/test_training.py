@@ -303,10 +303,12 @@ def test_train_command_creates_and_resumes(tmp_path):
     from iil_studio.cli import main
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
-            "--sessions-dir", str(tmp_path), "--quiet"]
+            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
+    assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True
+    assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "3072", "--quiet"]) == 0

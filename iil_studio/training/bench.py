@@ -122,6 +122,10 @@ def _plot(runs: list[dict[str, Any]], env: str, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from iil_studio.agent.algorithms import METHODS
+
+    # One colour per method whatever the grid's order, so that curves compare across figures.
+    colour = {m: f"C{i}" for i, m in enumerate(METHODS)}
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for method in dict.fromkeys(r["method"] for r in runs if r["env"] == env):
         curves = [_curve(r["metrics"]) for r in runs if r["env"] == env and r["method"] == method]
@@ -131,8 +135,8 @@ def _plot(runs: list[dict[str, Any]], env: str, path: Path) -> None:
         grid = np.linspace(0, min(c[0][-1] for c in curves), 60)
         ys = np.array([np.interp(grid, s, v) for s, v in curves])
         m, sd = ys.mean(0), ys.std(0)
-        ax.plot(grid, m, label=method)
-        ax.fill_between(grid, m - sd, m + sd, alpha=0.2)
+        ax.plot(grid, m, label=method, color=colour.get(method))
+        ax.fill_between(grid, m - sd, m + sd, alpha=0.2, color=colour.get(method))
     ax.set_xlabel("environment steps")
     ax.set_ylabel("task return")
     ax.set_title(env)
