@@ -201,6 +201,10 @@ class SymbolicRewardWrapper(gym.Wrapper):
         self._head = window - 1
         self._window = window
         self._zero_window = np.zeros(window * size, dtype=obs_space.dtype)
+        # Allocated by numpy, filled by the compiled step: cheaper than an array made and
+        # boxed inside compiled code.
+        self._out_size = self._obs_dim + window * size
+        self._out_dtype = obs_space.dtype
         self._x_obs = self._x[: self._obs_dim]
 
         # Without a tree the wrapper runs the constant tree 0 with no explanation slots:
@@ -307,8 +311,10 @@ class SymbolicRewardWrapper(gym.Wrapper):
             if head == self._window:
                 head = 0
             self._head = head
-            b, obs = _bonus_explained(prog, cv, vals, params, self._x, act, obs, self._explain_idx,
-                                      self.value_bound, self._ring, head)
+            out = np.empty(self._out_size, dtype=self._out_dtype)
+            b = _bonus_explained(prog, cv, vals, params, self._x, act, obs, self._explain_idx,
+                                 self.value_bound, self._ring, head, out)
+            obs = out
         else:
             b = _bonus(prog, cv, vals, params, self._x, act, obs)
         nonfinite = int(vals[-1])
@@ -366,10 +372,10 @@ def _bonus(prog, cv, vals, params, x, act, obs) -> float:
 
 
 @njit(cache=True, error_model="numpy", nogil=True)
-def _bonus_explained(prog, cv, vals, params, x, act, obs, idx, bound, ring, head):
+def _bonus_explained(prog, cv, vals, params, x, act, obs, idx, bound, ring, head, out) -> float:
     """:func:`_bonus`, then the explanation ``e_t = clip(values[idx])`` (zero-padded) into
-    ``ring[head]``; returns ``(b, concat(obs, window))``, the window in time order
-    (``ring[head]`` last)."""
+    ``ring[head]`` and ``concat(obs, window)`` into ``out``, the window in time order
+    (``ring[head]`` last); returns ``b``."""
     b = _bonus(prog, cv, vals, params, x, act, obs)
     n = obs.shape[0]
     window, size = ring.shape
@@ -377,12 +383,11 @@ def _bonus_explained(prog, cv, vals, params, x, act, obs, idx, bound, ring, head
     row[:] = 0.0
     for j in range(idx.shape[0]):
         row[j] = min(max(vals[idx[j]], -bound), bound)
-    out = np.empty(n + window * size, dtype=obs.dtype)
     out[:n] = obs
     for i in range(window):
         start = n + i * size
         out[start : start + size] = ring[(head + 1 + i) % window]
-    return b, out
+    return b
 
 
 def steps_per_second(env: gym.Env, n: int, seed: int = 0) -> float:

@@ -15,7 +15,9 @@ faster than one after the other). Then it writes, in ``OUT``:
 * ``bench.json`` — all of it, with every run's metrics and timings.
 
 A finished run's session is reused when the grid is run again, so an interrupted grid
-continues where it stopped.
+continues where it stopped, and two bench processes with disjoint methods or seeds can
+share one ``OUT`` (a last run over all of them writes the joint table). A session made with
+other settings is refused rather than passed off as this grid's.
 """
 
 from __future__ import annotations
