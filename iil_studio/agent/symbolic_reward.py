@@ -69,7 +69,7 @@ from gymnasium import spaces
 from numba import njit
 
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.evaluate import StepEvaluator, compile_step, step_kernel
+from iil_studio.symbolic.evaluate import compile_step, step_kernel
 from iil_studio.symbolic.explain import explanation_indices, explanation_size
 from iil_studio.symbolic.tree import Const, Reward, Tree
 
@@ -210,7 +210,6 @@ class SymbolicRewardWrapper(gym.Wrapper):
         # Without a tree the wrapper runs the constant tree 0 with no explanation slots:
         # b = 0, an all-padding explanation, and the same compiled step as with a tree.
         self._no_tree = compile_step(Tree((Const(0.0),)))
-        self._evaluator: StepEvaluator | None = None
         self._kernel_args = self._no_tree.kernel_args
         self._explain_idx = np.zeros(0, dtype=np.int64)
         self.version = 0
@@ -240,7 +239,6 @@ class SymbolicRewardWrapper(gym.Wrapper):
                     f"{self._x.shape[0]} inputs (observation then action)"
                 )
             idx = np.asarray(explanation_indices(evaluator.tree, self.depth), dtype=np.int64)
-        self._evaluator = evaluator
         self._kernel_args = (evaluator or self._no_tree).kernel_args
         self._explain_idx = idx
         self.reward = reward
@@ -302,9 +300,7 @@ class SymbolicRewardWrapper(gym.Wrapper):
         act = action
         if type(act) is not np.ndarray or act.ndim != 1:
             act = np.asarray(action, dtype=np.float64).reshape(-1)
-        # One compiled call per step (numba's argument dispatch is most of the cost): it
-        # stores a_t beside s_t in the input row, evaluates b(s_t, a_t), stores s_{t+1} for
-        # the next step and, with explanations, pushes e_t and builds the observation.
+        # One compiled call per step: see "Cost" in the module docstring.
         prog, cv, vals, params = self._kernel_args
         if self.explanations:
             head = self._head + 1

@@ -149,15 +149,21 @@ def _plot(runs: list[dict[str, Any]], env: str, path: Path) -> None:
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    """Arguments of ``iil-studio bench``."""
-    p.add_argument("--envs", default="iil_studio/HopperSparse-v0", help="comma-separated task ids")
+    """Arguments of ``iil-studio bench``; the defaults are :class:`TrainConfig`'s."""
+    from iil_studio.training.loop import TrainConfig
+
+    d = TrainConfig()
+    p.add_argument("--envs", default=d.env, help="comma-separated task ids")
     p.add_argument("--methods", default="ppo,iil-r,iil-re", help="comma-separated methods")
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
-    p.add_argument("--steps", type=positive_int, default=100_000, metavar="N", help="steps per run (default 1e5)")
-    p.add_argument("--beta", type=float, default=0.3, metavar="B", help="weight of the symbolic bonus (default 0.3)")
-    p.add_argument("--refit-every", type=positive_int, default=50, metavar="H", help="epochs between refits (default 50)")
-    p.add_argument("--discovery-seconds", type=float, default=30.0, metavar="S", help="first discovery budget (default 30)")
-    p.add_argument("--refit-seconds", type=float, default=10.0, metavar="S", help="refit discovery budget (default 10)")
+    p.add_argument("--steps", type=positive_int, default=d.steps, metavar="N", help=f"steps per run (default {d.steps:,})")
+    p.add_argument("--beta", type=float, default=d.beta, metavar="B", help=f"weight of the symbolic bonus (default {d.beta:g})")
+    p.add_argument("--refit-every", type=positive_int, default=d.refit_every, metavar="H",
+                   help=f"epochs between refits (default {d.refit_every})")
+    p.add_argument("--discovery-seconds", type=float, default=d.discovery_seconds, metavar="S",
+                   help=f"first discovery budget (default {d.discovery_seconds:g})")
+    p.add_argument("--refit-seconds", type=float, default=d.refit_seconds, metavar="S",
+                   help=f"refit discovery budget (default {d.refit_seconds:g})")
     p.add_argument("--normalize-reward", action="store_true",
                    help="every method: the task reward divided by the running std of its returns")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
@@ -193,17 +199,18 @@ def run(args: argparse.Namespace) -> int:
         name = f"{cfg.env.split('/')[-1]}-{cfg.method}-s{cfg.seed}-{cfg.steps}"
         console.print(f"[{i}/{len(configs)}] {cfg.env} {cfg.method} seed {cfg.seed}")
         t0 = time.perf_counter()
-        if Session.exists(name, root) and (stored := Session.open(name, root).config) != cfg.to_dict():
+        wanted = cfg.to_dict()
+        session = Session.open(name, root) if Session.exists(name, root) else None
+        if session is not None and session.config != wanted:
             from iil_studio.cli import UserError
 
-            k = sorted(k for k in cfg.to_dict() if stored.get(k) != cfg.to_dict()[k])[0]
-            raise UserError(f"{root / name} was run with {k}={stored.get(k)!r}, this grid asks for "
-                            f"{cfg.to_dict()[k]!r}; give the grid another --out")
-        if Session.exists(name, root) and Session.open(name, root).data.get("status") == "done":
-            session = Session.open(name, root)
+            k = sorted(k for k in wanted if session.config.get(k) != wanted[k])[0]
+            raise UserError(f"{root / name} was run with {k}={session.config.get(k)!r}, this grid asks for "
+                            f"{wanted[k]!r}; give the grid another --out")
+        if session is not None and session.data.get("status") == "done":
             seconds = float(session.data.get("bench_seconds", 0.0))
         else:
-            session = Session.open(name, root) if Session.exists(name, root) else Session.create(name, cfg.to_dict(), root)
+            session = session or Session.create(name, wanted, root)
             TrainingLoop.resume(session).run()
             seconds = time.perf_counter() - t0
             session.update(bench_seconds=seconds)
