@@ -217,3 +217,44 @@ def test_action_or_observation_of_the_wrong_size_is_refused():
     with pytest.raises(ValueError, match="do not match"):
         env.step(np.zeros(3))
     env.step([0.5])  # a list is taken as an array
+
+
+class _StridedEnv(gym.Env):
+    """Observations as strided, reversed or float32 views: not what the direct call takes."""
+
+    observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
+    action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
+
+    @staticmethod
+    def observation(t: int) -> np.ndarray:
+        base = np.arange(6.0) * t + 1.0
+        return (base[:3].copy(), base[::2], base[2::-1], base[:3].astype(np.float32))[t % 4]
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        self.t = 0
+        return self.observation(0), {}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        self.t += 1
+        return self.observation(self.t), 1.0, False, False, {}
+
+
+def test_every_dtype_and_layout_of_obs_and_act_gives_the_same_reward():
+    # The wrapper calls its compiled step directly only for its spaces' dtypes and contiguous
+    # arrays; anything else must take numba's dispatch and give the same numbers.
+    tree = parse("s0 * 10 + s1 + s2 * 0.5 + s3 - s4 * 3")
+    typed = SymbolicRewardWrapper(_StridedEnv(), tree, explanations=True, window=2)
+    other = SymbolicRewardWrapper(_StridedEnv(), tree, explanations=True, window=2)
+    typed.reset(seed=0)
+    other.reset(seed=0)
+    row = np.array([0.25, -0.5, 0.75, 0.125], dtype=np.float32)
+    variants = (row[:2].astype(np.float64), row[::2], row[1::-1], [0.25, -0.5], row[:2].copy())
+    for t in range(1, 11):
+        act = variants[t % len(variants)]
+        obs_a, r_a, *_, info_a = typed.step(np.array(act, dtype=np.float32))
+        obs_b, r_b, *_, info_b = other.step(act)
+        x = np.concatenate((_StridedEnv.observation(t - 1), np.asarray(act, dtype=np.float64)))
+        assert info_a["symbolic_bonus"] == pytest.approx(x[0] * 10 + x[1] + x[2] * 0.5 + x[3] - x[4] * 3)
+        assert info_b["symbolic_bonus"] == info_a["symbolic_bonus"] and r_b == r_a
+        np.testing.assert_array_equal(obs_b, obs_a)

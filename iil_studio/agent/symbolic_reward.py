@@ -45,14 +45,15 @@ the statistics, and so is every explanation value. The final reward is checked a
 (a task environment may return NaN): a non-finite reward is replaced by 0, flagged in
 ``info["reward_guarded"]`` and counted in :attr:`SymbolicRewardWrapper.guarded_rewards`.
 
-**Cost.** Per step, one compiled call stores ``a_t`` beside ``s_t`` in a preallocated input
-row, evaluates the tree, stores ``s_{t+1}`` for the next step and, with explanations, stores
-``e_t`` and builds the new observation (a new array, since callers may keep the observations
-they are given); then scalar arithmetic for the statistics. Without a tree the same call runs
-the constant tree 0. It is one call, not an evaluation and a second call for the
-explanation, because the fixed cost of calling compiled code from Python right after a
-MuJoCo step (numba's argument dispatch, on cold caches) is most of the wrapper's cost and
-does not grow with the tree; the README gives the measured figures per task.
+**Cost.** Per step, one compiled call (:func:`_step`) stores ``a_t`` beside ``s_t`` in the
+input row, evaluates the tree, stores ``s_{t+1}`` for the next step, updates the bonus
+statistics and computes the final reward; with explanations it also stores ``e_t`` and fills
+the new observation (a new array, since callers may keep the observations they are given).
+Without a tree the same call runs the constant tree 0. The fixed cost of entering compiled
+code from Python right after a MuJoCo step, on cold caches, is most of the wrapper's cost and
+does not grow with the tree, so the wrapper keeps all its state in two arrays (every array
+argument costs an unboxing) and calls the specialisation for its spaces' dtypes directly,
+past numba's type dispatch; the README gives the measured figures per task.
 :func:`steps_per_second` measures it.
 """
 
@@ -66,7 +67,8 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from numba import njit
+from numba import from_dtype, njit, types
+from numba.core.errors import NumbaError
 
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.evaluate import compile_step, step_kernel
@@ -121,6 +123,53 @@ def _flat_box(space: gym.Space, what: str) -> spaces.Box:
     return space
 
 
+# The wrapper's state lives in two arrays that the compiled step reads and writes, so that
+# one call takes four arrays, whatever the settings (every array argument costs numba an
+# unboxing, and after a MuJoCo step that is most of the wrapper's cost).
+#
+# ``meta`` (int64): the header below, then the explanation's node indices, then the tree's
+# program (``4 * n`` entries, rows of :func:`step_kernel`'s program).
+_Q, _NOBS, _W, _P, _HEAD, _S0, _PO, _NP, _CO, _VO, _NT, _IO, _NI, _PGO = range(14)
+_HEADER = 14
+# ``f`` (float64): the inputs ``x`` (q), the explanation ring (window * P, row ``head``
+# newest), the state block at ``meta[_S0]`` (offsets below), then the tree's params,
+# constants and node values.
+_RET, _MEAN, _VAR, _COUNT, _BETA, _GAMMA, _CLIP, _BOUND, _NORMALIZE, _TRAINING, _TASK = range(11)
+_STATE = 11
+
+
+def _direct(kernel: Any, *arg_types: types.Type) -> Any:
+    """``kernel``'s specialisation for ``arg_types``, called without numba's type dispatch
+    (``Dispatcher.compile`` and ``get_overload``): right after a MuJoCo step, on cold caches,
+    that dispatch is a fifth of the wrapper's cost. Its callers must pass exactly these types,
+    since compiled code does not check them; where numba cannot compile them, ``kernel``
+    itself (the normal dispatch, which reports the problem on the first step)."""
+    try:
+        kernel.compile(arg_types)
+        return kernel.get_overload(arg_types)
+    except (NumbaError, AttributeError, TypeError):
+        return kernel
+
+
+def _array(dtype: np.dtype) -> types.Array:
+    return types.Array(from_dtype(np.dtype(dtype)), 1, "C")
+
+
+class _Setting:
+    """A wrapper setting kept in the state block, where the compiled step reads it."""
+
+    def __init__(self, slot: int, kind: type) -> None:
+        self.slot, self.kind = slot, kind
+
+    def __get__(self, obj: SymbolicRewardWrapper | None, owner: type) -> Any:
+        if obj is None:
+            return self
+        return self.kind(obj._f[obj._s0 + self.slot])
+
+    def __set__(self, obj: SymbolicRewardWrapper, value: Any) -> None:
+        obj._f[obj._s0 + self.slot] = float(value)
+
+
 class SymbolicRewardWrapper(gym.Wrapper):
     """Adds the normalised symbolic bonus ``beta * b`` to the task reward and, optionally,
     the window of explanations to the observation (see the module docstring).
@@ -142,6 +191,22 @@ class SymbolicRewardWrapper(gym.Wrapper):
     :param value_bound: bound of the raw bonus and of explanation values.
     :param version: version number of ``reward``.
     """
+
+    #: Weight of the bonus.
+    beta = _Setting(_BETA, float)
+    #: Include the task reward.
+    use_task_reward = _Setting(_TASK, bool)
+    #: Divide the bonus by the running standard deviation of its returns.
+    normalize = _Setting(_NORMALIZE, bool)
+    #: Discount of the running return of the bonus.
+    gamma = _Setting(_GAMMA, float)
+    #: Bound of the normalised bonus (``inf`` for none).
+    clip = _Setting(_CLIP, float)
+    #: Bound of the raw bonus and of explanation values.
+    value_bound = _Setting(_BOUND, float)
+    #: Update the normalising statistics (``VecNormalize.training``); switch off to
+    #: evaluate a trained agent with frozen statistics.
+    training = _Setting(_TRAINING, bool)
 
     def __init__(
         self,
@@ -166,52 +231,50 @@ class SymbolicRewardWrapper(gym.Wrapper):
             raise RewardError(f"the explanation window must hold at least one explanation, got {window}")
         if not 0.0 <= gamma <= 1.0:
             raise RewardError(f"gamma must lie in [0, 1], got {gamma}")
-        self.beta = float(beta)
-        self.use_task_reward = bool(task_reward)
         self.explanations = bool(explanations)
-        self.normalize = bool(normalize)
-        self.gamma = float(gamma)
-        self.clip = math.inf if clip is None else float(clip)
-        self.value_bound = float(value_bound)
-        #: Update the normalising statistics (``VecNormalize.training``); switch off to
-        #: evaluate a trained agent with frozen statistics.
-        self.training = True
         #: Steps whose final reward was non-finite and replaced by 0.
         self.guarded_rewards = 0
         #: Node values the evaluator sanitised, over all steps.
         self.nonfinite_values = 0
         self._obs_dim = obs_space.shape[0]
-        self._x = np.zeros(self._obs_dim + act_space.shape[0], dtype=np.float64)
-        self.reset_statistics()
-
         self.depth = depth
         size = explanation_size(depth)
         #: Observation layout with explanations; ``None`` without.
         self.explanation_layout: ExplanationLayout | None = None
         if self.explanations:
             self.explanation_layout = ExplanationLayout(self._obs_dim, window, size)
-            bound = np.full(window * size, self.value_bound)
+            bound = np.full(window * size, float(value_bound))
             self.observation_space = spaces.Box(
                 low=np.concatenate((obs_space.low, -bound)).astype(obs_space.dtype),
                 high=np.concatenate((obs_space.high, bound)).astype(obs_space.dtype),
                 dtype=obs_space.dtype,
             )
-        # The window is a ring: row ``head`` holds the newest explanation.
-        self._ring = np.zeros((window, size), dtype=np.float64)
-        self._head = window - 1
+        q = self._obs_dim + act_space.shape[0]
         self._window = window
         self._zero_window = np.zeros(window * size, dtype=obs_space.dtype)
         # Allocated by numpy, filled by the compiled step: cheaper than an array made and
         # boxed inside compiled code.
         self._out_size = self._obs_dim + window * size
         self._out_dtype = obs_space.dtype
-        self._x_obs = self._x[: self._obs_dim]
+        # The compiled steps for the spaces' dtypes (what a VecEnv passes), called directly;
+        # anything else (other dtypes, strided arrays) goes through numba's dispatch.
+        self._act_dtype, self._obs_dtype = np.dtype(act_space.dtype), np.dtype(obs_space.dtype)
+        typed = (_array(np.int64), _array(np.float64), _array(self._act_dtype), _array(self._obs_dtype),
+                 types.float64, types.boolean)
+        self._direct_step = _direct(_step, *typed)
+        self._direct_explained = _direct(_step_explained, *typed, _array(self._out_dtype))
+        s0 = self._s0 = q + window * size
+        self._meta = np.zeros(_HEADER, dtype=np.int64)
+        self._meta[[_Q, _NOBS, _W, _P, _HEAD, _S0]] = (q, self._obs_dim, window, size, window - 1, s0)
+        self._f = np.zeros(s0 + _STATE, dtype=np.float64)
+        self.beta, self.use_task_reward, self.normalize = beta, task_reward, normalize
+        self.gamma, self.value_bound, self.training = gamma, value_bound, True
+        self.clip = math.inf if clip is None else float(clip)
+        self.reset_statistics()
 
         # Without a tree the wrapper runs the constant tree 0 with no explanation slots:
         # b = 0, an all-padding explanation, and the same compiled step as with a tree.
         self._no_tree = compile_step(Tree((Const(0.0),)))
-        self._kernel_args = self._no_tree.kernel_args
-        self._explain_idx = np.zeros(0, dtype=np.int64)
         self.version = 0
         self.reward: Reward | None = None
         self.set_reward(reward, version)
@@ -229,18 +292,30 @@ class SymbolicRewardWrapper(gym.Wrapper):
         """
         if isinstance(version, bool) or not isinstance(version, int | np.integer):
             raise RewardError(f"a reward version is an integer, got {version!r}")
-        evaluator = None
+        q = int(self._meta[_Q])
+        evaluator = self._no_tree
         idx = np.zeros(0, dtype=np.int64)
         if reward is not None:
             evaluator = compile_step(reward)
-            if evaluator.n_inputs > self._x.shape[0]:
+            if evaluator.n_inputs > q:
                 raise RewardError(
                     f"the tree reads input s{evaluator.n_inputs - 1} but this environment has "
-                    f"{self._x.shape[0]} inputs (observation then action)"
+                    f"{q} inputs (observation then action)"
                 )
             idx = np.asarray(explanation_indices(evaluator.tree, self.depth), dtype=np.int64)
-        self._kernel_args = (evaluator or self._no_tree).kernel_args
-        self._explain_idx = idx
+        prog, cv, vals, params = evaluator.kernel_args
+        # Rebuild both arrays around the new tree; inputs, ring and state carry over.
+        meta = self._meta[:_HEADER].copy()
+        keep = int(meta[_S0]) + _STATE
+        meta[_PO], meta[_NP] = keep, params.shape[0]
+        meta[_CO] = keep + params.shape[0]
+        meta[_VO] = meta[_CO] + cv.shape[0]
+        meta[_NT], meta[_IO], meta[_NI] = prog.shape[0], _HEADER, idx.shape[0]
+        meta[_PGO] = _HEADER + idx.shape[0]
+        self._meta = np.concatenate((meta, idx, prog.ravel()))
+        self._f = np.concatenate((self._f[:keep], params, cv, np.zeros_like(vals)))
+        self._ring = self._f[q : self._s0].reshape(self._window, -1)
+        self._stats = self._f[self._s0 + _RET : self._s0 + _COUNT + 1]
         self.reward = reward
         self.version = int(version)
         if reset_statistics:
@@ -249,8 +324,7 @@ class SymbolicRewardWrapper(gym.Wrapper):
     def reset_statistics(self) -> None:
         """Start the running return and its mean/variance over, as a fresh
         ``RunningMeanStd`` (mean 0, variance 1, count 1e-4)."""
-        # (running return, mean, variance, count) of the returns of b.
-        self._stats = (0.0, 0.0, 1.0, 1e-4)
+        self._f[self._s0 + _RET : self._s0 + _COUNT + 1] = (0.0, 0.0, 1.0, 1e-4)
 
     def get_statistics(self) -> list[float]:
         """The bonus normaliser's state (running return, mean, variance, count), for checkpoints."""
@@ -261,18 +335,18 @@ class SymbolicRewardWrapper(gym.Wrapper):
         values = tuple(float(v) for v in stats)
         if len(values) != 4 or not all(math.isfinite(v) for v in values) or values[2] < 0 or values[3] <= 0:
             raise RewardError(f"invalid bonus statistics {list(stats)!r}")
-        self._stats = values
+        self._stats[:] = values
 
     @property
     def bonus_std(self) -> float:
         """The current ``sigma`` that the bonus is divided by."""
-        return math.sqrt(self._stats[2] + RETURN_EPSILON)
+        return math.sqrt(float(self._stats[_VAR]) + RETURN_EPSILON)
 
     # -- explanations --------------------------------------------------------------------
 
     def explanation_window(self) -> np.ndarray:
         """The explanations in the latest observation, (window, P), oldest first; a copy."""
-        order = (self._head + 1 + np.arange(self._window)) % self._window
+        order = (int(self._meta[_HEAD]) + 1 + np.arange(self._window)) % self._window
         return self._ring[order]
 
     # -- gymnasium -----------------------------------------------------------------------
@@ -280,13 +354,14 @@ class SymbolicRewardWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """Reset the task; the running return restarts and the window is all zeros."""
         obs, info = self.env.reset(seed=seed, options=options)
-        self._x_obs[...] = obs
-        self._stats = (0.0, *self._stats[1:])
+        f = self._f
+        f[: self._obs_dim] = obs
+        f[self._s0 + _RET] = 0.0
         info["reward_version"] = self.version
         if not self.explanations:
             return obs, info
         self._ring.fill(0.0)
-        self._head = self._window - 1
+        self._meta[_HEAD] = self._window - 1
         return np.concatenate((obs, self._zero_window), dtype=self._zero_window.dtype), info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -300,49 +375,22 @@ class SymbolicRewardWrapper(gym.Wrapper):
         act = action
         if type(act) is not np.ndarray or act.ndim != 1:
             act = np.asarray(action, dtype=np.float64).reshape(-1)
+        task_reward = float(task_reward)
         # One compiled call per step: see "Cost" in the module docstring.
-        prog, cv, vals, params = self._kernel_args
+        typed = (type(obs) is np.ndarray and act.dtype is self._act_dtype and obs.dtype is self._obs_dtype
+                 and obs.ndim == 1 and act.flags.c_contiguous and obs.flags.c_contiguous)
         if self.explanations:
-            head = self._head + 1
-            if head == self._window:
-                head = 0
-            self._head = head
             out = np.empty(self._out_size, dtype=self._out_dtype)
-            b = _bonus_explained(prog, cv, vals, params, self._x, act, obs, self._explain_idx,
-                                 self.value_bound, self._ring, head, out)
+            reward, b, nonfinite, guarded = (self._direct_explained if typed else _step_explained)(
+                self._meta, self._f, act, obs, task_reward, terminated or truncated, out)
             obs = out
         else:
-            b = _bonus(prog, cv, vals, params, self._x, act, obs)
-        nonfinite = int(vals[-1])
-        self.nonfinite_values += nonfinite
-        task_reward = float(task_reward)
-
-        # Conditional expressions and one tuple of statistics, not min/max and attributes:
-        # this arithmetic runs every step, and that form takes a third of the time.
-        bound = self.value_bound
-        bonus = -bound if b < -bound else (bound if b > bound else b)
-        if self.normalize:
-            ret, mean, var, count = self._stats
-            ret = ret * self.gamma + bonus
-            if self.training:
-                # RunningMeanStd.update_from_moments with a batch of one (variance 0).
-                total = count + 1.0
-                delta = ret - mean
-                mean += delta / total
-                var = (var * count + delta * delta * count / total) / total
-                count = total
-            self._stats = (0.0 if (terminated or truncated) else ret, mean, var, count)
-            bonus /= math.sqrt(var + RETURN_EPSILON)
-            clip = self.clip
-            bonus = -clip if bonus < -clip else (clip if bonus > clip else bonus)
-        reward = self.beta * bonus
-        if self.use_task_reward:
-            reward += task_reward
-        guarded = not math.isfinite(reward)
+            reward, b, nonfinite, guarded = (self._direct_step if typed else _step)(
+                self._meta, self._f, act, obs, task_reward, terminated or truncated)
+        if nonfinite:
+            self.nonfinite_values += nonfinite
         if guarded:
             self.guarded_rewards += 1
-            reward = 0.0
-
         info["task_reward"] = task_reward
         info["symbolic_bonus"] = b
         info["reward_version"] = self.version
@@ -351,39 +399,73 @@ class SymbolicRewardWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
-def _bonus(prog, cv, vals, params, x, act, obs) -> float:
-    """``b(s_t, a_t)`` with ``s_t`` already in ``x``: store ``act`` after it, evaluate, then
-    store ``obs`` (``s_{t+1}``) for the next step."""
+@njit(cache=True, error_model="numpy")
+def _step(meta, f, act, obs, task_reward, done):
+    """One step of the wrapper's arithmetic on its two state arrays (layout above):
+    store ``a_t`` beside ``s_t``, evaluate ``b``, store ``s_{t+1}``, update the statistics
+    of the returns of ``b`` as ``VecNormalize`` does, and return
+    ``(reward, b, sanitised values, guarded)``."""
     n = obs.shape[0]
-    if n + act.shape[0] != x.shape[0]:
+    q = meta[_Q]
+    if n != meta[_NOBS] or n + act.shape[0] != q:
         # Compiled code does not check bounds: a wrong shape must stop here.
         raise ValueError("observation and action do not match the wrapper's spaces")
     for j in range(act.shape[0]):
-        x[n + j] = act[j]
-    b = step_kernel(prog, cv, x, vals, params)
+        f[n + j] = act[j]
+    nt = meta[_NT]
+    pgo, co, vo, po = meta[_PGO], meta[_CO], meta[_VO], meta[_PO]
+    prog = meta[pgo : pgo + 4 * nt].reshape((nt, 4))
+    b = step_kernel(prog, f[co : co + nt], f[:q], f[vo : vo + nt + 1], f[po : po + meta[_NP]])
     for i in range(n):
-        x[i] = obs[i]
-    return b
+        f[i] = obs[i]
+
+    s = meta[_S0]
+    bound = f[s + _BOUND]
+    bonus = min(max(b, -bound), bound)
+    if f[s + _NORMALIZE] != 0.0:
+        ret = f[s + _RET] * f[s + _GAMMA] + bonus
+        mean, var, count = f[s + _MEAN], f[s + _VAR], f[s + _COUNT]
+        if f[s + _TRAINING] != 0.0:
+            # RunningMeanStd.update_from_moments with a batch of one (variance 0).
+            total = count + 1.0
+            delta = ret - mean
+            mean += delta / total
+            var = (var * count + delta * delta * count / total) / total
+            f[s + _MEAN], f[s + _VAR], f[s + _COUNT] = mean, var, total
+        f[s + _RET] = 0.0 if done else ret
+        clip = f[s + _CLIP]
+        bonus = min(max(bonus / np.sqrt(var + RETURN_EPSILON), -clip), clip)
+    reward = f[s + _BETA] * bonus
+    if f[s + _TASK] != 0.0:
+        reward += task_reward
+    guarded = not np.isfinite(reward)
+    if guarded:
+        reward = 0.0
+    return reward, b, int(f[vo + nt]), guarded
 
 
-@njit(cache=True, error_model="numpy", nogil=True)
-def _bonus_explained(prog, cv, vals, params, x, act, obs, idx, bound, ring, head, out) -> float:
-    """:func:`_bonus`, then the explanation ``e_t = clip(values[idx])`` (zero-padded) into
-    ``ring[head]`` and ``concat(obs, window)`` into ``out``, the window in time order
-    (``ring[head]`` last); returns ``b``."""
-    b = _bonus(prog, cv, vals, params, x, act, obs)
-    n = obs.shape[0]
-    window, size = ring.shape
-    row = ring[head]
-    row[:] = 0.0
-    for j in range(idx.shape[0]):
-        row[j] = min(max(vals[idx[j]], -bound), bound)
+@njit(cache=True, error_model="numpy")
+def _step_explained(meta, f, act, obs, task_reward, done, out):
+    """:func:`_step`, then the explanation ``e_t = clip(values[idx])`` (zero-padded) into
+    the ring's next row and ``concat(obs, window)`` into ``out``, the window in time order
+    (newest last)."""
+    res = _step(meta, f, act, obs, task_reward, done)
+    n, q, window, size = obs.shape[0], meta[_Q], meta[_W], meta[_P]
+    head = meta[_HEAD] + 1
+    if head == window:
+        head = 0
+    meta[_HEAD] = head
+    bound = f[meta[_S0] + _BOUND]
+    vo, io = meta[_VO], meta[_IO]
+    row = q + head * size
+    f[row : row + size] = 0.0
+    for j in range(meta[_NI]):
+        f[row + j] = min(max(f[vo + meta[io + j]], -bound), bound)
     out[:n] = obs
     for i in range(window):
-        start = n + i * size
-        out[start : start + size] = ring[(head + 1 + i) % window]
-    return b
+        src = q + ((head + 1 + i) % window) * size
+        out[n + i * size : n + (i + 1) * size] = f[src : src + size]
+    return res
 
 
 def steps_per_second(env: gym.Env, n: int, seed: int = 0) -> float:
