@@ -385,6 +385,13 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
     assert main(["bench", "--envs", PENDULUM, "--methods", "magic", "--out", str(out)]) == 2
     # Sessions of other settings are not passed off as this grid's.
     assert main([*args, "--normalize-reward"]) == 2
+    # A session made before a setting existed ran with its default, and is reused.
+    for path in (out / "sessions").glob("*/session.json"):
+        stored = json.loads(path.read_text())
+        del stored["config"]["normalize_reward"]
+        path.write_text(json.dumps(stored))
+    assert main(args) == 0
+    assert main([*args, "--normalize-reward"]) == 2
 
 
 def test_steps_to_reach_and_final_return():
@@ -412,6 +419,23 @@ def test_mean_curve_averages_seeds_over_their_common_epochs():
     # average first reaches 5 at its third epoch, ppo's own never does.
     assert summary["iil-r"]["mean_curve_steps_to_ppo_final"] == 3 * 1024
     assert summary["ppo"]["mean_curve_steps_to_ppo_final"] is None
+    assert summary["ppo"]["starts_at_final"] is False
+
+
+def test_bench_gives_no_ratio_when_ppo_never_improved():
+    from iil_studio.training.bench import _table, summarise
+
+    def run(method, values):
+        rows = [{"step": 1024 * (i + 1), "task_return": v} for i, v in enumerate(values)]
+        return {"env": "E", "method": method, "seed": 0, "metrics": rows, "seconds": 1.0,
+                "final_return": values[-1], "disagreement": None}
+
+    # PPO earns nothing throughout (a milestone task it never solves): every curve "reaches"
+    # its final return 0 at once, and a ratio of 1.00 would read as a tie.
+    summary = summarise([run("ppo", [0.0] * 6), run("iil-r", [0.0, 1.0, 2.0, 2.0, 2.0, 2.0])])
+    assert summary["E"]["ppo"]["starts_at_final"] is True
+    table = _table(summary)
+    assert "no ratio" in table and "× PPO's" not in table
 
 
 def test_sparse_hopper_trains_with_the_shipped_demonstrations(tmp_path):

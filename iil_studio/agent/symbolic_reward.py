@@ -123,9 +123,10 @@ def _flat_box(space: gym.Space, what: str) -> spaces.Box:
     return space
 
 
-# The wrapper's state lives in two arrays that the compiled step reads and writes, so that
-# one call takes four arrays, whatever the settings (every array argument costs numba an
-# unboxing, and after a MuJoCo step that is most of the wrapper's cost).
+# The wrapper's state lives in two arrays that the compiled step reads and writes: settings,
+# running statistics and the explanation ring are updated in compiled code, nothing but the
+# step's results comes back to Python, and the call's argument types are the same for every
+# tree and setting, so that one specialisation, called directly (:func:`_direct`), serves all.
 #
 # ``meta`` (int64): the header below, then the explanation's node indices, then the tree's
 # program (``4 * n`` entries, rows of :func:`step_kernel`'s program).

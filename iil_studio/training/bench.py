@@ -88,7 +88,8 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
             finals = np.array([r["final_return"] for r in rs])
             reach = np.array([steps_to_reach(r["metrics"], target) for r in rs])
             dis = [r["disagreement"] for r in rs if r.get("disagreement") is not None]
-            mean_reach = steps_to_reach(mean_curve(rs), target)
+            curve = mean_curve(rs)
+            mean_reach = steps_to_reach(curve, target)
             out[env][method] = {
                 "mean_curve_steps_to_ppo_final": mean_reach if math.isfinite(mean_reach) else None,
                 "final_mean": float(np.nanmean(finals)), "final_std": float(np.nanstd(finals)), "seeds": len(rs),
@@ -97,6 +98,11 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
                 "disagreement": float(np.mean(dis)) if dis else None,
                 "wall_seconds": float(sum(r["seconds"] for r in rs)),
             }
+            if method == "ppo":
+                # A curve that is at its final return from its first window never improved: a
+                # ratio of steps to that return says nothing (every method "reaches" it).
+                first = curve[min(3, len(curve)) - 1]["step"] if curve else math.nan
+                out[env][method]["starts_at_final"] = bool(mean_reach == first)
     return out
 
 
@@ -106,11 +112,14 @@ def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
              "|---|---|---|---|---|---|---|"]
     for env, methods in summary.items():
         ppo_reach = methods.get("ppo", {}).get("mean_curve_steps_to_ppo_final")
+        flat = methods.get("ppo", {}).get("starts_at_final", False)
         for method, s in methods.items():
             reach = "—" if s["steps_to_ppo_final"] is None else f"{s['steps_to_ppo_final']:,.0f} ({s['reached_in']}/{s['seeds']})"
             mean_reach = s.get("mean_curve_steps_to_ppo_final")
             curve = "never" if mean_reach is None else f"{mean_reach:,.0f}"
-            if mean_reach is not None and ppo_reach and method != "ppo":
+            if flat:
+                curve += " (PPO never improved on its first epochs: no ratio)"
+            elif mean_reach is not None and ppo_reach and method != "ppo":
                 curve += f" ({mean_reach / ppo_reach:.2f} × PPO's)"
             dis = "—" if s["disagreement"] is None else f"{s['disagreement']:.1%}"
             lines.append(f"| {env} | {method} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {curve} | {reach} | {dis} "
@@ -174,7 +183,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
 
-    from iil_studio.training.loop import TrainConfig, TrainingLoop
+    from iil_studio.training.loop import TrainConfig, TrainingError, TrainingLoop
     from iil_studio.training.session import Session
 
     torch.set_num_threads(1)
@@ -201,12 +210,18 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.perf_counter()
         wanted = cfg.to_dict()
         session = Session.open(name, root) if Session.exists(name, root) else None
-        if session is not None and session.config != wanted:
+        if session is not None:
             from iil_studio.cli import UserError
 
-            k = sorted(k for k in wanted if session.config.get(k) != wanted[k])[0]
-            raise UserError(f"{root / name} was run with {k}={session.config.get(k)!r}, this grid asks for "
-                            f"{wanted[k]!r}; give the grid another --out")
+            try:
+                # A setting added since the session was made takes its default, as on resume.
+                stored = TrainConfig.from_dict(session.config).to_dict()
+            except TrainingError as exc:
+                raise UserError(f"{root / name}: {exc}") from None
+            if stored != wanted:
+                k = sorted(k for k in wanted if stored.get(k) != wanted[k])[0]
+                raise UserError(f"{root / name} was run with {k}={stored.get(k)!r}, this grid asks for "
+                                f"{wanted[k]!r}; give the grid another --out")
         if session is not None and session.data.get("status") == "done":
             seconds = float(session.data.get("bench_seconds", 0.0))
         else:
