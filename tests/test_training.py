@@ -119,7 +119,12 @@ def test_recording_is_readable_by_rerun(trained):
     rerun = Path(sys.executable).with_name("rerun")
     out = subprocess.run([str(rerun), "rrd", "stats", str(parts[0])], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert session.recording_id in out.stdout + out.stderr
+    text = out.stdout + out.stderr
+    assert session.recording_id in text
+    # Read back: the scalars, each version's tree as text, the poses and explanation channels.
+    for entity in ("/metrics/task_return", "/metrics/R", "/metrics/RMSE", "/metrics/disagreement",
+                   "/reward/tree", "/rollout/bodies", "/rollout/skeleton", "/rollout/bonus", "/rollout/explanations/"):
+        assert entity in text, entity
 
 
 def test_resume_continues_where_it_stopped(trained, tmp_path):

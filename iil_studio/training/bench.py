@@ -7,8 +7,9 @@ faster than one after the other). Then it writes, in ``OUT``:
 * ``table.md`` — the shape of the paper's Table 2: per task and method the final task return
   (mean of each run's last 10 % of epochs), mean ± std over seeds, the step at which the
   seed-mean learning curve (3-epoch average) first reaches ``ppo``'s mean final return
-  (and its ratio to ``ppo``'s own), the steps each run needs for it (mean over the seeds
-  that reach it; "—" if none does), and
+  (and its ratio to ``ppo``'s own; no ratio when ``ppo``'s curve is at its final return from
+  its first epochs, since every method then "reaches" it at once), the steps each run needs
+  for it (mean over the seeds that reach it; "—" if none does), and
   the learned tree's disagreement with the expert cost (share of |x − c| > 0.1);
 * ``curves-<task>.png`` — learning curves (task return against environment steps, mean over
   seeds with a band of ± one std);
