@@ -3,8 +3,11 @@ SymbolicRewardWrapper with the bonus, and with the bonus plus explanations, in o
 
     python benchmarks/bench_wrapper.py [--steps 5000] [--repeats 5] [--json out.json]
 
-The tree is a random 30-40 token tree over all operators; the three environments are
-timed interleaved and the best of ``--repeats`` is kept, since the machine is shared.
+The tree is a random 30-40 token tree over all operators; the environments are timed
+interleaved and the best of ``--repeats`` is kept, since the machine is shared. A fourth
+environment, "floor", is a wrapper that enters compiled code once per step with the same
+arguments and writes the same ``info`` keys but does no work: what any wrapper built this
+way pays, against which the bonus and explanations can be read.
 """
 
 from __future__ import annotations
@@ -15,10 +18,38 @@ from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from numba import njit, types
 
 from iil_studio.agent import SymbolicRewardWrapper, steps_per_second
+from iil_studio.agent.symbolic_reward import _array, _direct
 from iil_studio.symbolic.tree import random_tree
 from iil_studio.tasks import task_inputs
+
+
+@njit(cache=True)
+def _noop(meta, f, act, obs, task_reward, done):
+    return task_reward, 0.0, 0, False
+
+
+class FloorWrapper(gym.Wrapper):
+    """One direct call of a compiled no-op per step, with the wrapper's arguments and info keys."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self._meta, self._f = np.zeros(16, dtype=np.int64), np.zeros(64)
+        self._call = _direct(_noop, _array(np.int64), _array(np.float64), _array(env.action_space.dtype),
+                             _array(env.observation_space.dtype), types.float64, types.boolean)
+
+    def step(self, action):
+        obs, task_reward, terminated, truncated, info = self.env.step(action)
+        task_reward = float(task_reward)
+        reward, b, nonfinite, guarded = self._call(self._meta, self._f, action, obs, task_reward, terminated or truncated)
+        info["task_reward"] = task_reward
+        info["symbolic_bonus"] = b
+        info["reward_version"] = 0
+        info["symbolic_nonfinite"] = nonfinite
+        info["reward_guarded"] = guarded
+        return obs, reward, terminated, truncated, info
 
 
 def main() -> None:
@@ -33,6 +64,7 @@ def main() -> None:
         tree = random_tree(np.random.default_rng(3), task_inputs(env_id).size, max_length=40, min_length=30)
         envs = {
             "bare": gym.make(env_id),
+            "floor": FloorWrapper(gym.make(env_id)),
             "bonus": SymbolicRewardWrapper(gym.make(env_id), tree),
             "bonus+explanations": SymbolicRewardWrapper(gym.make(env_id), tree, explanations=True),
         }

@@ -68,7 +68,8 @@ def test_bundled_hopper_teacher_hops(tmp_path, capsys):
     assert meta["steps_trained"] == shipped["steps_trained"]
 
 
-@pytest.mark.parametrize(("env", "at_least"), [("Hopper-v5", 3000), ("HalfCheetah-v5", 5000), ("Walker2d-v5", 3500)])
+@pytest.mark.parametrize(("env", "at_least"), [("Hopper-v5", 3000), ("HalfCheetah-v5", 5000), ("Walker2d-v5", 3500),
+                                              ("Ant-v5", 2000)])
 def test_shipped_locomotion_demonstrations_are_expert_and_match_their_task(env, at_least):
     from iil_studio.demonstrations import bundled_teacher
     from iil_studio.tasks import task_inputs
@@ -189,10 +190,17 @@ def test_bundled_inverted_pendulum_is_an_expert():
     assert not demos.terminated.any() and demos.rewards.sum() == demos.n
 
 
-def test_no_bundled_demonstrations_is_a_clear_error():
+def test_no_bundled_demonstrations_is_a_clear_error(tmp_path, monkeypatch):
+    import iil_studio.demonstrations as demonstrations
+
+    assert bundled_demonstrations("iil_studio/AntSparse-v0").name == "Ant-v5.npz"
+    assert bundled_demonstrations("iil_studio/HopperSparse-v0").name == "Hopper-v5.npz"
+    # Every task ships demonstrations now; an installation without them must still say what to do.
+    monkeypatch.setattr(demonstrations, "bundled_folder", lambda: tmp_path)
     with pytest.raises(DemonstrationError, match="no demonstrations ship for Ant-v5.*iil-studio expert --env Ant-v5"):
         bundled_demonstrations("iil_studio/AntSparse-v0")
-    assert bundled_demonstrations("iil_studio/HopperSparse-v0").name == "Hopper-v5.npz"
+    with pytest.raises(DemonstrationError, match="no teacher ships for Ant-v5"):
+        demonstrations.bundled_teacher("Ant-v5")
     with pytest.raises(RewardError, match="unknown task"):
         bundled_demonstrations("Pong-v5")
 

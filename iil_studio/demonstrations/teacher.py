@@ -4,9 +4,10 @@ The paper's expert "is a teacher policy (PPO) that has been trained to achieve a
 near-optimal solution". A teacher always trains on the dense base environment of a task
 (a sparse variant only changes the reward, and a teacher should be an expert on the task
 itself). Hyper-parameters (:data:`TEACHER_CONFIGS`) are rl-baselines3-zoo's tuned PPO
-settings for the MuJoCo v3 tasks (``hyperparams/ppo.yml``; Ant uses the zoo's untuned
-defaults, and Hopper SB3's PPO defaults, because the zoo's Hopper settings learned to stand
-rather than hop on Hopper-v5), with observation and reward normalisation by SB3's
+settings for the MuJoCo v3 tasks (``hyperparams/ppo.yml``; Ant uses the zoo's settings for
+AntBulletEnv-v0, because its untuned Ant-v3 entry flailed on Ant-v5, and Hopper SB3's PPO
+defaults, because the zoo's Hopper settings learned to stand rather than hop on Hopper-v5),
+with observation and reward normalisation by SB3's
 ``VecNormalize``. PPO's last policy is often not its best (on Hopper it swings between
 hopping and standing), so training evaluates the deterministic policy every
 ``eval_every`` steps and keeps the best one. The
@@ -108,7 +109,11 @@ TEACHER_CONFIGS: dict[str, TeacherConfig] = {
     "Walker2d-v5": TeacherConfig(
         n_steps=512, batch_size=32, n_epochs=20, learning_rate=5.05041e-05, gamma=0.99, gae_lambda=0.95,
         clip_range=0.1, ent_coef=0.000585045, vf_coef=0.871923, max_grad_norm=1.0),
-    "Ant-v5": TeacherConfig(),
+    # SB3's defaults (the zoo's untuned Ant-v3 entry) gave a teacher of return 477 ± 236 here;
+    # the zoo's AntBulletEnv-v0 settings (one env instead of 16, no gSDE) gave 2294 ± 663.
+    "Ant-v5": TeacherConfig(
+        n_steps=512, batch_size=128, n_epochs=20, learning_rate=3e-5, gamma=0.99, gae_lambda=0.9,
+        clip_range=0.4, **_ZOO_RELU),
     "InvertedPendulum-v5": TeacherConfig(n_steps=512, batch_size=64, n_epochs=10, learning_rate=1e-3, gae_lambda=0.9),
 }
 
