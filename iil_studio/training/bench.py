@@ -53,7 +53,11 @@ def final_return(rows: list[dict[str, Any]]) -> float:
     return float(v[-max(1, v.size // 10):].mean())
 
 
-def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = 3) -> float:
+#: Epochs a learning curve is averaged over before it counts as reaching a return.
+REACH_WINDOW = 3
+
+
+def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = REACH_WINDOW) -> float:
     """The first step at which the task return, averaged over ``window`` epochs, reaches
     ``target`` (``nan`` if it never does)."""
     s, v = _curve(rows)
@@ -102,7 +106,7 @@ def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]
             if method == "ppo":
                 # A curve that is at its final return from its first window never improved: a
                 # ratio of steps to that return says nothing (every method "reaches" it).
-                first = curve[min(3, len(curve)) - 1]["step"] if curve else math.nan
+                first = curve[min(REACH_WINDOW, len(curve)) - 1]["step"] if curve else math.nan
                 out[env][method]["starts_at_final"] = bool(mean_reach == first)
     return out
 
