@@ -397,6 +397,23 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
         path.write_text(json.dumps(stored))
     assert main(args) == 0
     assert main([*args, "--normalize-reward"]) == 2
+    # PPO never reads beta: its sessions serve a grid at another beta, untouched.
+    before = {p: p.read_bytes() for p in (out / "sessions").glob("*/session.json")}
+    assert main([*args, "--beta", "0.05"]) == 0
+    assert {p: p.read_bytes() for p in before} == before
+
+
+def test_outcome_settings_drop_only_what_the_method_never_reads():
+    from iil_studio.training.loop import TrainConfig
+
+    ppo, iil_r, iil_e, gail = (TrainConfig(env=PENDULUM, method=m) for m in ("ppo", "iil-r", "iil-e", "gail"))
+    assert "beta" not in ppo.outcome_settings() and "refit_every" not in ppo.outcome_settings()
+    assert "warmup_steps" not in ppo.outcome_settings() and "normalize_reward" in ppo.outcome_settings()
+    assert iil_r.outcome_settings() == iil_r.to_dict()
+    assert "beta" not in iil_e.outcome_settings() and "refit_every" in iil_e.outcome_settings()
+    assert "refit_rounds" in gail.outcome_settings() and "discovery_seconds" not in gail.outcome_settings()
+    assert TrainConfig(env=PENDULUM, method="ppo", beta=0.05).outcome_settings() == ppo.outcome_settings()
+    assert TrainConfig(env=PENDULUM, method="iil-r", beta=0.05).outcome_settings() != iil_r.outcome_settings()
 
 
 def test_steps_to_reach_and_final_return():

@@ -18,7 +18,8 @@ faster than one after the other). Then it writes, in ``OUT``:
 A finished run's session is reused when the grid is run again, so an interrupted grid
 continues where it stopped, and two bench processes with disjoint methods or seeds can
 share one ``OUT`` (a last run over all of them writes the joint table). A session made with
-other settings is refused rather than passed off as this grid's.
+other settings is refused rather than passed off as this grid's; settings a method never
+reads (PPO's ``beta``, for one) are not compared, so one PPO run serves grids at every ``--beta``.
 """
 
 from __future__ import annotations
@@ -213,14 +214,14 @@ def run(args: argparse.Namespace) -> int:
         name = f"{cfg.env.split('/')[-1]}-{cfg.method}-s{cfg.seed}-{cfg.steps}"
         console.print(f"[{i}/{len(configs)}] {cfg.env} {cfg.method} seed {cfg.seed}")
         t0 = time.perf_counter()
-        wanted = cfg.to_dict()
+        wanted = cfg.outcome_settings()
         session = Session.open(name, root) if Session.exists(name, root) else None
         if session is not None:
             from iil_studio.cli import UserError
 
             try:
                 # A setting added since the session was made takes its default, as on resume.
-                stored = TrainConfig.from_dict(session.config).to_dict()
+                stored = TrainConfig.from_dict(session.config).outcome_settings()
             except TrainingError as exc:
                 raise UserError(f"{root / name}: {exc}") from None
             if stored != wanted:
@@ -230,7 +231,7 @@ def run(args: argparse.Namespace) -> int:
         if session is not None and session.data.get("status") == "done":
             seconds = float(session.data.get("bench_seconds", 0.0))
         else:
-            session = session or Session.create(name, wanted, root)
+            session = session or Session.create(name, cfg.to_dict(), root)
             TrainingLoop.resume(session).run()
             seconds = time.perf_counter() - t0
             session.update(bench_seconds=seconds)

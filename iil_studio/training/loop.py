@@ -189,6 +189,24 @@ class TrainConfig:
             raise TrainingError(f"unknown training setting(s): {', '.join(unknown)}")
         return cls(**data)
 
+    def outcome_settings(self) -> dict[str, Any]:
+        """:meth:`to_dict` less the settings this run's method never reads (PPO has no
+        ``beta``, no discriminator and no refits), so that runs which must train alike compare
+        equal: the bench reuses a PPO session whatever ``--beta`` the grid asks for.
+
+        :return: the settings that can change what this run does.
+        """
+        m = METHODS[self.method]
+        unused: set[str] = set()
+        if not m.symbolic_bonus:
+            unused.add("beta")
+        if not m.needs_tree:
+            unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode"}
+        if not self.uses_expert:
+            unused |= {"warmup_steps", "discriminator_rounds", "refit_rounds", "dataset_size", "buffer_size",
+                       "demonstrations"}
+        return {k: v for k, v in self.to_dict().items() if k not in unused}
+
     @property
     def uses_expert(self) -> bool:
         """The method needs demonstrations and a discriminator."""
