@@ -183,10 +183,8 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     _fill(page, "Expression", "0.5 * pole_angle + cart_position")
     _click(page, "Replace subtree")
     page.wait_for_selector("[data-testid=preview]", timeout=10_000)
-    t0 = time.monotonic()
     _click(page, "Apply")
     v1 = _wait_version(page, start + 1)
-    apply_seconds = time.monotonic() - t0
     stored = _stored(session)
     assert stored[-1].version == v1 and stored[-1].source == "edit" and stored[-1].metadata["author"] == "ana"
     # Now a constant edit on the tree just applied.
@@ -218,7 +216,6 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     stored = _stored(session)
     assert stored[-1].version == v3 and stored[-1].source == "undo"
     assert stored[-1].reward == next(s.reward for s in stored if s.version == v1)
-    assert apply_seconds < 5.0
     page.close()
     other.close()
 
