@@ -13,9 +13,10 @@ with |x - c| > 0.1, section 4.4.3), R and RMSE, with the tree's length.
 from __future__ import annotations
 
 import argparse
-import json
 import statistics
 from pathlib import Path
+
+from common import write_json
 
 from iil_studio.discovery import DiscoveryConfig, discover, load_dataset
 from iil_studio.symbolic.text import to_infix
@@ -59,11 +60,7 @@ def main() -> None:
     for m in MODES:
         print(f"{m}: mean disagreement {100 * summary[m]['disagreement_mean']:.1f} %, mean R {summary[m]['r_mean']:.3f}"
               f" over {len(rows)} session(s), {args.budget:.0f} s each")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"budget": args.budget, "seed": args.seed, "rows": rows, "summary": summary},
-                                        indent=2))
-        print(f"wrote {args.json}")
+    write_json(args.json, {"budget": args.budget, "seed": args.seed, "rows": rows, "summary": summary})
 
 
 if __name__ == "__main__":

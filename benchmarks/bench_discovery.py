@@ -22,7 +22,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import platform
@@ -31,6 +30,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from common import write_json
 
 from iil_studio.discovery import CostDataset, DiscoveryConfig
 from iil_studio.discovery.genetic_programming import fit_genetic_program
@@ -238,10 +238,7 @@ def main() -> None:
             print(f"rules {rule}: {n}/{len(rows)} recovered within {args.rules_budget:.0f} s (flat)")
         suites["rules"] = {"rows": rows, "summary": summary, "budget": args.rules_budget}
     out.update(suites)
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2))
-        print(f"wrote {args.json}")
+    write_json(args.json, out)
 
 
 if __name__ == "__main__":

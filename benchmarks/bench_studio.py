@@ -19,15 +19,13 @@ round trip p95 ≤ 200 ms under load.
 from __future__ import annotations
 
 import argparse
-import json
-import socket
 import sys
 import tempfile
 import threading
 import time
 from pathlib import Path
 
-import numpy as np
+from common import free_port, latency_stats, write_json
 
 from iil_studio.studio.app import Studio
 from iil_studio.studio.channel import TrainingProcess
@@ -36,18 +34,6 @@ from iil_studio.training.loop import NewRewardVersion, Pause, Resume, TrainConfi
 from iil_studio.training.session import Session
 
 CHROMIUM = "/usr/bin/chromium"
-
-
-def _port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _stats(xs: list[float]) -> dict:
-    a = np.array(xs) * 1000.0
-    return {"n": len(xs), "median_ms": float(np.median(a)), "p95_ms": float(np.percentile(a, 95)),
-            "max_ms": float(a.max())}
 
 
 def measure_apply(studio: Studio, n: int) -> list[float]:
@@ -131,7 +117,7 @@ def main() -> None:
     session = Session.create("bench", cfg.to_dict(), root)
     process = TrainingProcess(session.folder)
     process.start()
-    studio = Studio(session, process, port=_port())
+    studio = Studio(session, process, port=free_port())
     results: dict = {"env": args.env, "machine": "2-core CPU"}
     try:
         t0 = time.perf_counter()
@@ -141,14 +127,14 @@ def main() -> None:
             time.sleep(0.2)
         results["first_tree_seconds"] = time.perf_counter() - t0
         time.sleep(3)  # let PPO get going
-        results["apply_load"] = _stats(measure_apply(studio, args.applies))
-        results["round_trip_load"] = _stats(measure_round_trips(studio.url, args.round_trips))
+        results["apply_load"] = latency_stats(measure_apply(studio, args.applies))
+        results["round_trip_load"] = latency_stats(measure_round_trips(studio.url, args.round_trips))
         process.send(Pause())
         while studio.stage != "paused":
             time.sleep(0.1)
         time.sleep(1)
-        results["apply_idle"] = _stats(measure_apply(studio, args.applies))
-        results["round_trip_idle"] = _stats(measure_round_trips(studio.url, args.round_trips))
+        results["apply_idle"] = latency_stats(measure_apply(studio, args.applies))
+        results["round_trip_idle"] = latency_stats(measure_round_trips(studio.url, args.round_trips))
         process.send(Resume())
     finally:
         studio.close_training(process)
@@ -157,10 +143,7 @@ def main() -> None:
         r = results[key]
         print(f"{key:<16} median {r['median_ms']:8.1f} ms   p95 {r['p95_ms']:8.1f} ms   (n={r['n']})")
     print(f"first tree after {results['first_tree_seconds']:.1f} s")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(results, indent=2))
-        print(f"wrote {args.json}")
+    write_json(args.json, results)
 
 
 if __name__ == "__main__":

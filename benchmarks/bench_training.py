@@ -19,12 +19,13 @@ Prints a table and writes ``--json PATH``.
 from __future__ import annotations
 
 import argparse
-import json
 import multiprocessing as mp
 import resource
 import tempfile
 import time
 from pathlib import Path
+
+from common import write_json
 
 
 def _one(env: str, method: str, steps: int, buffer: int, refit_every: int, out: mp.Queue) -> None:
@@ -73,11 +74,8 @@ def main() -> None:
         rel = f"{(base / r['fps'] - 1) * 100:+.1f} % time/step vs ppo" if base and r["fps"] else ""
         print(f"{r['method']:<8} {r['fps']:8.0f} steps/s  peak RSS {r['peak_rss_mb']:7.0f} MB  "
               f"(buffer {r['buffer_mb']:.0f} MB)  {rel}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"env": args.env, "steps": args.steps, "buffer": args.buffer,
-                                         "refit_every": args.refit_every, "runs": rows}, indent=2))
-        print(f"wrote {args.json}")
+    write_json(args.json, {"env": args.env, "steps": args.steps, "buffer": args.buffer,
+                           "refit_every": args.refit_every, "runs": rows})
 
 
 if __name__ == "__main__":

@@ -13,11 +13,11 @@ way pays, against which the bonus and explanations can be read.
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
+from common import write_json
 from numba import njit, types
 
 from iil_studio.agent import SymbolicRewardWrapper, steps_per_second
@@ -78,9 +78,7 @@ def main() -> None:
                        "slowdown": {k: best["bare"] / v - 1 for k, v in best.items()}}
         print(f"{env_id} (tree of {len(tree)} tokens): " + ", ".join(
             f"{k} {v:,.0f} steps/s ({100 * (best['bare'] / v - 1):+.1f}% time per step)" for k, v in best.items()))
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(out, indent=2))
+    write_json(args.json, out)
 
 
 if __name__ == "__main__":

@@ -114,17 +114,12 @@ def test_set_frame_poses_exactly_and_reports(server, pendulum) -> None:
         assert player.frame == 0 and seen == [0]
         assert player.slider.max == r.length and player.slider.value == 0 and not player.slider.disabled
         assert np.array_equal(player.mj_data.qpos, r.qpos[0])
-        times = []
         for i in (1, 17, r.length, 3):
-            t = time.perf_counter()
             player.set_frame(i)
-            times.append(time.perf_counter() - t)
             assert np.array_equal(player.mj_data.qpos, r.qpos[i]) and np.array_equal(player.mj_data.qvel, r.qvel[i])
             assert player.frame == i and player.slider.value == i and seen[-1] == i
             assert f"frame {i} / {r.length}" in player.info.content
         assert f"**Episode {r.episode}**" in player.info.content and "task return" in player.info.content
-        print(f"set_frame: mean {1e3 * np.mean(times):.2f} ms, max {1e3 * max(times):.2f} ms")
-        assert np.mean(times) < 0.05
         for bad in (-1, r.length + 1):
             with pytest.raises(RolloutError, match="outside"):
                 player.set_frame(bad)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import time
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -250,7 +249,8 @@ def test_node_list_matches_the_drawing() -> None:
     assert format_key("lo:2", (0, 1)) == "lo:2/root.0.1"
 
 
-def test_large_hierarchical_reward_renders_fast() -> None:
+def test_large_hierarchical_reward_draws_every_node() -> None:
+    # benchmarks/bench_views.py times this drawing.
     rng = np.random.default_rng(0)
     hi = random_tree(rng, 17, 40, n_refs=5, min_length=38)
     arith = ("add", "sub", "mul", "div", "sin", "cos", "n2", "neg", "abs", "max", "min")
@@ -258,11 +258,6 @@ def test_large_hierarchical_reward_renders_fast() -> None:
     r = HierarchicalReward(hi, lo)
     vals = node_values(r, rng.normal(size=17))
     svg = render_tree_svg(r, values=vals, selected=("lo:3", ()))
-    assert len(nodes(svg)) == len(hi) + sum(len(t) for t in lo)
-    times = []
-    for _ in range(15):
-        t0 = time.perf_counter()
-        render_tree_svg(r, values=vals, selected=("lo:3", ()))
-        times.append(time.perf_counter() - t0)
-    # The best of several runs: robust to other work on the machine.
-    assert min(times) < 0.010
+    found = nodes(svg)
+    assert len(found) == len(hi) + sum(len(t) for t in lo)
+    assert {target for target, _ in found} == {"hi"} | {f"lo:{k}" for k in range(1, 6)}
