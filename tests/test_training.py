@@ -146,6 +146,45 @@ def test_resume_continues_where_it_stopped(trained, tmp_path):
     assert all(v.version > before[-1]["reward_version"] for v in log.of(NewRewardVersion))
 
 
+def test_a_killed_run_resumes_from_its_checkpoint_without_repeating_epochs(tmp_path):
+    # The disk state of a process killed between two checkpoints: the folder as it is when
+    # epoch 5's metrics are out (checkpoints at epochs 1 and 3; training thread, so nothing
+    # else writes meanwhile).
+    cfg = fast_config(method="ppo", steps=2048)
+    loop = TrainingLoop(cfg, Session.create("whole", cfg.to_dict(), tmp_path))
+    crashed = tmp_path / "crashed"
+    loop.subscribe(lambda e: shutil.copytree(loop.session.folder, crashed)
+                   if isinstance(e, Metrics) and e.step == 5 * 256 else None)
+    loop.run()
+    session = Session.open(crashed)
+    assert [r["step"] for r in session.metrics()] == [256, 512, 768, 1024, 1280]
+    resumed = TrainingLoop.resume(session)
+    assert resumed.step == 768
+    steps = [r["step"] for r in session.metrics()]
+    assert steps == [256, 512, 768]
+    set_aside = [json.loads(line)["step"] for line in (crashed / "metrics-discarded.jsonl").read_text().splitlines()]
+    assert set_aside == [1024, 1280]
+    assert session.events()[-1]["kind"] == "resume" and session.events()[-1]["discarded_metrics"] == 2
+    assert resumed.run() == "done"
+    steps = [r["step"] for r in session.metrics()]
+    assert steps == sorted(set(steps)) and steps[-1] >= 2048
+    # The resumed run logs the epochs the whole one did, each once.
+    assert steps == [r["step"] for r in loop.session.metrics()]
+
+
+def test_discarding_metrics_moves_rows_and_keeps_the_rest(tmp_path):
+    s = Session.create("rows", fast_config().to_dict(), tmp_path)
+    for step in (256, 512, 768):
+        s.append_metrics({"step": step, "task_return": float(step), "R": float("nan")})
+    assert s.discard_metrics_after(1024) == 0 and not (s.folder / "metrics-discarded.jsonl").exists()
+    assert s.discard_metrics_after(256) == 2
+    assert s.metrics() == [{"step": 256, "task_return": 256.0, "R": None}]
+    # No checkpoint at all: a resume starts over, and every row is set aside (appended).
+    assert s.discard_metrics_after(0) == 1 and s.metrics() == []
+    moved = [json.loads(line)["step"] for line in (s.folder / "metrics-discarded.jsonl").read_text().splitlines()]
+    assert moved == [512, 768, 256]
+
+
 def test_normalized_task_reward_is_rescaled_and_its_statistics_resume(tmp_path):
     cfg = fast_config(method="iil-r", steps=768, normalize_reward=True)
     session = Session.create("norm", cfg.to_dict(), tmp_path)
@@ -387,6 +426,15 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
     # A second run reuses the finished sessions instead of training again.
     assert main(args) == 0
     assert json.loads((out / "bench.json").read_text())["seconds"] < data["seconds"]
+    # A run killed after a checkpoint resumes from it, and the time up to it still counts.
+    killed = sorted((out / "sessions").glob("*-s1-*"))[0]
+    stored = json.loads((killed / "session.json").read_text())
+    assert stored["bench_seconds_at_checkpoint"] == pytest.approx(stored["bench_seconds"], abs=1.0)
+    stored.update(status="running", bench_seconds_at_checkpoint=1000.0)
+    (killed / "session.json").write_text(json.dumps(stored))
+    assert main(args) == 0
+    assert json.loads((killed / "session.json").read_text())["status"] == "done"
+    assert 1000.0 <= json.loads((out / "bench.json").read_text())["runs"][1]["seconds"] < 1000.0 + data["seconds"]
     assert main(["bench", "--envs", PENDULUM, "--methods", "magic", "--out", str(out)]) == 2
     # Sessions of other settings are not passed off as this grid's.
     assert main([*args, "--normalize-reward"]) == 2
@@ -403,13 +451,14 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
     assert {p: p.read_bytes() for p in before} == before
 
 
-def test_outcome_settings_drop_only_what_the_method_never_reads():
+def test_outcome_settings_drop_only_what_cannot_change_the_run():
     from iil_studio.training.loop import TrainConfig
 
     ppo, iil_r, iil_e, gail = (TrainConfig(env=PENDULUM, method=m) for m in ("ppo", "iil-r", "iil-e", "gail"))
     assert "beta" not in ppo.outcome_settings() and "refit_every" not in ppo.outcome_settings()
     assert "warmup_steps" not in ppo.outcome_settings() and "normalize_reward" in ppo.outcome_settings()
-    assert iil_r.outcome_settings() == iil_r.to_dict()
+    assert iil_r.outcome_settings() == {k: v for k, v in iil_r.to_dict().items() if k != "checkpoint_every"}
+    assert TrainConfig(env=PENDULUM, method="iil-r", checkpoint_every=0).outcome_settings() == iil_r.outcome_settings()
     assert "beta" not in iil_e.outcome_settings() and "refit_every" in iil_e.outcome_settings()
     assert "refit_rounds" in gail.outcome_settings() and "discovery_seconds" not in gail.outcome_settings()
     assert TrainConfig(env=PENDULUM, method="ppo", beta=0.05).outcome_settings() == ppo.outcome_settings()

@@ -15,8 +15,10 @@ faster than one after the other). Then it writes, in ``OUT``:
   seeds with a band of ± one std);
 * ``bench.json`` — all of it, with every run's metrics and timings.
 
-A finished run's session is reused when the grid is run again, so an interrupted grid
-continues where it stopped, and two bench processes with disjoint methods or seeds can
+A finished run's session is reused when the grid is run again, and an unfinished one resumes
+from its last checkpoint (every 50 epochs), so an interrupted grid continues where it
+stopped; the epochs it had logged past that checkpoint are set aside, not counted twice.
+Two bench processes with disjoint methods or seeds can
 share one ``OUT`` (a last run over all of them writes the joint table). A session made with
 other settings is refused rather than passed off as this grid's; settings a method never
 reads (PPO's ``beta``, for one) are not compared, so one PPO run serves grids at every ``--beta``.
@@ -56,6 +58,9 @@ def final_return(rows: list[dict[str, Any]]) -> float:
 
 #: Epochs a learning curve is averaged over before it counts as reaching a return.
 REACH_WINDOW = 3
+#: Epochs between a bench run's checkpoints: a run killed part way (a 10^6-step run takes
+#: most of an hour here) resumes from the last one and loses at most this many epochs.
+CHECKPOINT_EVERY = 50
 
 
 def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = REACH_WINDOW) -> float:
@@ -189,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     import torch
     from rich.console import Console
 
-    from iil_studio.training.loop import TrainConfig, TrainingError, TrainingLoop
+    from iil_studio.training.loop import CheckpointSaved, TrainConfig, TrainingError, TrainingLoop
     from iil_studio.training.session import Session
 
     torch.set_num_threads(1)
@@ -204,7 +209,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
     configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
-                           normalize_reward=args.normalize_reward, snapshot_every=0, checkpoint_every=0)
+                           normalize_reward=args.normalize_reward, snapshot_every=0,
+                           checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"
     root.mkdir(parents=True, exist_ok=True)
@@ -232,8 +238,19 @@ def run(args: argparse.Namespace) -> int:
             seconds = float(session.data.get("bench_seconds", 0.0))
         else:
             session = session or Session.create(name, cfg.to_dict(), root)
-            TrainingLoop.resume(session).run()
-            seconds = time.perf_counter() - t0
+            loop = TrainingLoop.resume(session)
+            # A run killed part way resumes from its last checkpoint: the time up to that
+            # checkpoint counts, the time after it is spent again.
+            spent = float(session.data.get("bench_seconds_at_checkpoint", 0.0)) if session.has_checkpoint() else 0.0
+            t0 = time.perf_counter()
+
+            def note_time(event, session=session, spent=spent, t0=t0) -> None:
+                if isinstance(event, CheckpointSaved):
+                    session.update(bench_seconds_at_checkpoint=spent + time.perf_counter() - t0)
+
+            loop.subscribe(note_time)
+            loop.run()
+            seconds = spent + time.perf_counter() - t0
             session.update(bench_seconds=seconds)
         rows = session.metrics()
         last_fit = [r for r in rows if r.get("disagreement") is not None]

@@ -191,13 +191,14 @@ class TrainConfig:
 
     def outcome_settings(self) -> dict[str, Any]:
         """:meth:`to_dict` less the settings this run's method never reads (PPO has no
-        ``beta``, no discriminator and no refits), so that runs which must train alike compare
-        equal: the bench reuses a PPO session whatever ``--beta`` the grid asks for.
+        ``beta``, no discriminator and no refits) and less how often it saves a checkpoint, so
+        that runs which must train alike compare equal: the bench reuses a PPO session whatever
+        ``--beta`` the grid asks for.
 
         :return: the settings that can change what this run does.
         """
         m = METHODS[self.method]
-        unused: set[str] = set()
+        unused: set[str] = {"checkpoint_every"}
         if not m.symbolic_bonus:
             unused.add("beta")
         if not m.needs_tree:
@@ -931,6 +932,10 @@ class TrainingLoop:
             # Stopped before its first checkpoint: start over, numbering versions after the
             # stored ones (the first discovery then starts from the newest of them).
             loop._adopt_latest_version()
+        # Epochs logged after that checkpoint by a process that then died are trained again.
+        discarded = session.discard_metrics_after(loop.step)
+        if discarded:
+            session.append_event("resume", step=loop.step, discarded_metrics=discarded)
         return loop
 
     def run(self) -> str:

@@ -5,6 +5,8 @@ A session is a folder ``sessions/NAME/``::
     session.json            what ran: the training config, when, the Rerun recording id
     rewards/v0001.reward.json   every reward version (reward files, with provenance metadata)
     metrics.jsonl           one JSON object per epoch (step, returns, R, RMSE, ...)
+    metrics-discarded.jsonl rows of epochs that a crash lost before they reached a checkpoint
+                            (set aside on resume, since training repeats those steps)
     events.jsonl            stages, commands and edits, one JSON object a line
     rollouts/step-…npz      rollout snapshots (poses and tree inputs, :mod:`iil_studio.rollouts`)
     checkpoints/latest/     the newest resumable checkpoint (agent, normaliser, discriminator,
@@ -251,6 +253,29 @@ class Session:
     def metrics(self) -> list[dict[str, Any]]:
         """Every row of ``metrics.jsonl``."""
         return list(self._read_lines("metrics.jsonl"))
+
+    def discard_metrics_after(self, step: int) -> int:
+        """Set aside the metrics rows past ``step``, the step of the checkpoint a resume starts from.
+
+        A run killed between two checkpoints has logged epochs that its resume trains again;
+        keeping both would put two figures at the same steps of every curve. The rows move to
+        ``metrics-discarded.jsonl`` (appended, so nothing stored is lost) and ``metrics.jsonl``
+        is replaced atomically by the rows up to ``step``.
+
+        :return: how many rows were set aside.
+        """
+        rows = self.metrics()
+        late = [r for r in rows if int(r.get("step", 0)) > step]
+        if not late:
+            return 0
+        for r in late:
+            self._append("metrics-discarded.jsonl", r)
+        kept = "".join(json.dumps(r, allow_nan=False, default=float) + "\n" for r in rows if int(r.get("step", 0)) <= step)
+        try:
+            atomic_write(self.folder / "metrics.jsonl", kept.encode("utf-8"))
+        except OSError as exc:
+            raise SessionError(f"session {self.name}: cannot rewrite metrics.jsonl ({exc})") from None
+        return len(late)
 
     def events(self) -> list[dict[str, Any]]:
         """Every row of ``events.jsonl``."""
