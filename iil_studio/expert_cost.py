@@ -236,11 +236,18 @@ class PolicyBuffer:
         self._next = int((self._next + o.shape[0]) % self.capacity)
         self._size = min(self.capacity, self._size + o.shape[0])
 
+    def latest(self, n: int) -> tuple[np.ndarray, np.ndarray]:
+        """The last ``n`` transitions added (all of them if fewer), oldest first, as copies
+        of (obs, act): what the current policy does, where :meth:`sample` mixes in older ones."""
+        n = max(0, min(int(n), self._size))
+        order = (self._next - n + np.arange(n)) % self.capacity
+        return self._obs[order], self._act[order]
+
     def state_dict(self) -> dict[str, np.ndarray]:
         """The filled part of the buffer in insertion order and its sampler state, for
         :meth:`load_state_dict` (e.g. through ``np.savez``)."""
-        order = (self._next - self._size + np.arange(self._size)) % self.capacity
-        return {"obs": self._obs[order], "act": self._act[order], "capacity": np.array(self.capacity)}
+        obs, act = self.latest(self._size)
+        return {"obs": obs, "act": act, "capacity": np.array(self.capacity)}
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Replace the contents by a :meth:`state_dict`'s (shapes are checked)."""

@@ -111,6 +111,10 @@ def test_policy_buffer_is_a_bounded_ring_with_uniform_sampling():
     assert counts.min() > 850 and counts.max() < 1150
     distinct, _ = buffer.sample(100, replace=False)
     assert len(np.unique(distinct[:, 0])) == 100
+    obs, act = buffer.latest(60)  # the newest, oldest first, across the end of the ring
+    np.testing.assert_array_equal(act[:, 0], np.arange(190, 250))
+    np.testing.assert_array_equal(obs[:, 1], -np.arange(190, 250))
+    assert buffer.latest(10**6)[1].shape == (100, 1) and buffer.latest(0)[0].shape == (0, 2)
     buffer.add(np.zeros((300, 2)), np.full((300, 1), 7.0))
     assert len(buffer) == 100 and set(np.unique(buffer.sample(50)[1])) == {7.0}
 

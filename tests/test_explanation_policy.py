@@ -20,6 +20,7 @@ from iil_studio.agent import (
     SymbolicRewardWrapper,
     explanation_policy_kwargs,
     make_agent,
+    restart_explanation_statistics,
 )
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.explain import explanation_size
@@ -146,3 +147,40 @@ def test_methods_table():
     assert METHODS["iil-re"].wrapper_kwargs()["beta"] == 0.3
     with pytest.raises(RewardError):
         METHODS["ppo"].wrapper_kwargs()
+
+
+def test_explanation_statistics_restart_for_a_new_tree_and_keep_the_task_entries():
+    agent = make_agent("ppo", _env(window=4), explanations=True, seed=0, n_steps=256)
+    venv = agent.get_env()
+    agent.learn(256)
+    layout = venv.get_attr("explanation_layout")[0]
+    n = layout.obs_dim
+    assert (layout.window, layout.explanation_size) == (4, P)
+    rms = venv.obs_rms
+    task_mean, task_var, count = rms.mean[:n].copy(), rms.var[:n].copy(), rms.count
+    rng = np.random.default_rng(0)
+    e = np.zeros((1000, P))
+    e[:, 0] = rng.normal(50.0, 20.0, 1000)  # a node on another scale than the old tree's
+    e[:, 1] = rng.normal(-0.1, 0.01, 1000)
+    assert restart_explanation_statistics(venv, layout, e)
+    for w in range(4):
+        slot = slice(n + w * P, n + (w + 1) * P)
+        np.testing.assert_allclose(rms.mean[slot][:2], e[:, :2].mean(0))
+        np.testing.assert_allclose(rms.var[slot][:2], e[:, :2].var(0))
+        assert np.all(rms.var[slot][2:] == 0.0) and np.all(rms.mean[slot][2:] == 0.0)
+    np.testing.assert_array_equal(rms.mean[:n], task_mean)
+    np.testing.assert_array_equal(rms.var[:n], task_var)
+    assert rms.count == count
+    # What the policy sees of the new node is whitened, not pinned at the clip.
+    obs = np.concatenate((np.zeros(n), np.tile(e[0], 4)))[None]
+    seen = venv.normalize_obs(obs)[0, n]
+    assert abs(seen - (e[0, 0] - e[:, 0].mean()) / e[:, 0].std()) < 1e-3
+    # No samples: the entries start over at mean 0 and variance 1.
+    assert restart_explanation_statistics(venv, layout, np.zeros((0, P)))
+    assert np.all(rms.mean[n:] == 0.0) and np.all(rms.var[n:] == 1.0)
+    with pytest.raises(RewardError, match=rf"explanations must be \(N, {P}\), got \(3, 7\)"):
+        restart_explanation_statistics(venv, layout, np.zeros((3, 7)))
+    with pytest.raises(RewardError, match="the normaliser has"):
+        restart_explanation_statistics(venv, ExplanationLayout(n, 2, P), e)
+    # An environment without observation normalisation has nothing to restart.
+    assert not restart_explanation_statistics(venv.venv, layout, e)

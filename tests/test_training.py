@@ -14,6 +14,7 @@ import pytest
 
 from iil_studio.rollouts import Rollout, RolloutError, load_rollout
 from iil_studio.symbolic.errors import RewardError as RewardErrorLike
+from iil_studio.symbolic.explain import explain
 from iil_studio.symbolic.text import parse
 from iil_studio.tasks import task_inputs
 from iil_studio.training import (
@@ -33,6 +34,7 @@ from iil_studio.training import (
     TrainingError,
     TrainingLoop,
 )
+from iil_studio.training.loop import EXPLANATION_SAMPLES, LEGACY_SETTINGS
 
 PENDULUM = "InvertedPendulum-v5"
 FAST = dict(n_steps=256, batch_size=64, epoch_steps=256, warmup_steps=512, discovery_seconds=2.0,
@@ -67,6 +69,15 @@ def trained(tmp_path_factory):
     session = Session.create("pendulum", cfg.to_dict(), root)
     loop = TrainingLoop(cfg, session)
     log = Log(loop)
+    loop.whitening = []  # the explanation entries' statistics as each new version is swapped in
+
+    def note_whitening(event) -> None:
+        if isinstance(event, NewRewardVersion):
+            rms = loop.venv.obs_rms
+            obs, act = loop.buffer.latest(EXPLANATION_SAMPLES)
+            loop.whitening.append((event.reward, rms.mean.copy(), rms.var.copy(), np.concatenate((obs, act), 1)))
+
+    loop.subscribe(note_whitening)
     reason = loop.run()
     return loop, session, log, reason, root
 
@@ -91,6 +102,33 @@ def test_reward_versions_are_numbered_stored_and_refit(trained):
     assert [v.version for v in stored] == [v.version for v in versions]
     assert stored[-1].reward == versions[-1].reward
     assert stored[1].metadata["parent"] == 1 and stored[1].metadata["changes"]
+
+
+def test_each_new_tree_sets_the_whitening_of_its_explanations(trained):
+    loop, _, _, _, _ = trained
+    layout = loop.reward_wrappers[0].explanation_layout
+    n, p = layout.obs_dim, layout.explanation_size
+    assert len(loop.whitening) >= 2
+    for reward, mean, var, x in loop.whitening:
+        e = explain(reward, x.astype(np.float64))
+        for w in range(layout.window):
+            np.testing.assert_allclose(mean[n + w * p : n + (w + 1) * p], e.mean(0), rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(var[n + w * p : n + (w + 1) * p], e.var(0), rtol=1e-9, atol=1e-12)
+    # Sessions written before the setting existed kept running statistics, and still read so.
+    legacy = {k: v for k, v in loop.config.to_dict().items() if k != "explanation_statistics"}
+    assert TrainConfig.from_dict(legacy).explanation_statistics == LEGACY_SETTINGS["explanation_statistics"] == "running"
+    assert loop.config.explanation_statistics == "refit"
+
+
+def test_running_explanation_statistics_are_left_to_vecnormalize(tmp_path):
+    cfg = fast_config(steps=512, refit_every=100, explanation_statistics="running")
+    loop = TrainingLoop(cfg)
+    seen = []
+    loop.subscribe(lambda e: seen.append(loop.venv.obs_rms.var.copy()) if isinstance(e, NewRewardVersion) else None)
+    loop.run()
+    layout = loop.reward_wrappers[0].explanation_layout
+    # The warm-up ran without a tree: all-zero explanations, whose running variance is ~0.
+    assert seen and np.all(seen[0][layout.obs_dim:] < 1e-3)
 
 
 def test_metrics_and_rollouts_know_their_reward_version(trained):
@@ -300,6 +338,8 @@ def test_config_errors_name_the_problem():
         TrainConfig(env=PENDULUM, steps=0)
     with pytest.raises(TrainingError, match="unknown training setting"):
         TrainConfig.from_dict({"env": PENDULUM, "colour": "red"})
+    with pytest.raises(TrainingError, match="explanation_statistics must be 'refit' or 'running', got 'fresh'"):
+        TrainConfig(env=PENDULUM, explanation_statistics="fresh")
 
 
 def test_session_folder_errors(tmp_path):
@@ -457,12 +497,16 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     ppo, iil_r, iil_e, gail = (TrainConfig(env=PENDULUM, method=m) for m in ("ppo", "iil-r", "iil-e", "gail"))
     assert "beta" not in ppo.outcome_settings() and "refit_every" not in ppo.outcome_settings()
     assert "warmup_steps" not in ppo.outcome_settings() and "normalize_reward" in ppo.outcome_settings()
-    assert iil_r.outcome_settings() == {k: v for k, v in iil_r.to_dict().items() if k != "checkpoint_every"}
+    assert iil_r.outcome_settings() == {k: v for k, v in iil_r.to_dict().items()
+                                        if k not in ("checkpoint_every", "explanation_statistics")}
     assert TrainConfig(env=PENDULUM, method="iil-r", checkpoint_every=0).outcome_settings() == iil_r.outcome_settings()
     assert "beta" not in iil_e.outcome_settings() and "refit_every" in iil_e.outcome_settings()
     assert "refit_rounds" in gail.outcome_settings() and "discovery_seconds" not in gail.outcome_settings()
     assert TrainConfig(env=PENDULUM, method="ppo", beta=0.05).outcome_settings() == ppo.outcome_settings()
     assert TrainConfig(env=PENDULUM, method="iil-r", beta=0.05).outcome_settings() != iil_r.outcome_settings()
+    assert "explanation_statistics" not in iil_r.outcome_settings() and "explanation_statistics" in iil_e.outcome_settings()
+    assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="running").outcome_settings()
+            != TrainConfig(env=PENDULUM, method="iil-re").outcome_settings())
 
 
 def test_steps_to_reach_and_final_return():

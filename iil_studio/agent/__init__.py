@@ -5,10 +5,20 @@
 * :class:`ExplanationExtractor` is the GRU over the explanations that conditions the actor
   and the critic (eqs. 9 and 10).
 * :func:`make_agent` builds PPO (the paper's settings), A2C or TRPO with that network;
-  :data:`METHODS` lists the methods of the paper's comparison.
+  :data:`METHODS` lists the methods of the paper's comparison;
+  :func:`restart_explanation_statistics` re-estimates the whitening of the explanation
+  entries when the tree changes.
 """
 
-from iil_studio.agent.algorithms import ALGORITHMS, METHODS, PPO_SETTINGS, Algorithm, Method, make_agent
+from iil_studio.agent.algorithms import (
+    ALGORITHMS,
+    METHODS,
+    PPO_SETTINGS,
+    Algorithm,
+    Method,
+    make_agent,
+    restart_explanation_statistics,
+)
 from iil_studio.agent.explanation_policy import (
     NET_ARCH,
     ExplanationExtractor,
@@ -38,5 +48,6 @@ __all__ = [
     "explanation_policy_kwargs",
     "make_agent",
     "mlp_policy_kwargs",
+    "restart_explanation_statistics",
     "steps_per_second",
 ]

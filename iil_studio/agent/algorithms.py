@@ -18,6 +18,15 @@ then dividing by the running standard deviation") is SB3's ``VecNormalize`` with
 :class:`~iil_studio.agent.symbolic_reward.SymbolicRewardWrapper` and the task reward keeps
 its scale, as in the paper. The statistics live in the agent's ``VecNormalize``
 (``agent.get_env()``); save it with the agent to reuse them.
+
+The running statistics suit the task observation, whose entries keep their meaning, but
+not the explanations: slot ``j`` holds whichever node the current tree has at pre-order
+position ``j``, so after a swap its mean and variance are those of another node, averaged
+over every tree of the run, and with a count in the hundreds of thousands they take
+longer than a refit period to move. A slot whose earlier nodes ranged widely is squashed
+to a near-constant input (on a 10^6-step Walker2d run, 4 of its 14 live slots reached the
+policy with a standard deviation under 0.15). :func:`restart_explanation_statistics` sets
+those entries from the new tree's explanations on the agent's latest inputs at each swap.
 """
 
 from __future__ import annotations
@@ -26,6 +35,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import gymnasium as gym
+import numpy as np
 from sb3_contrib import TRPO
 from stable_baselines3 import A2C, PPO
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -43,6 +53,7 @@ __all__ = [
     "Algorithm",
     "Method",
     "make_agent",
+    "restart_explanation_statistics",
 ]
 
 Algorithm = Literal["ppo", "a2c", "trpo"]
@@ -193,3 +204,33 @@ def make_agent(
     policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})
     settings = {**(PPO_SETTINGS if algo == "ppo" else {}), **kwargs}
     return cls("MlpPolicy", venv, policy_kwargs=policy_kwargs, seed=seed, device=device, verbose=verbose, **settings)
+
+
+def restart_explanation_statistics(venv: VecEnv, layout: ExplanationLayout, explanations: np.ndarray) -> bool:
+    """Set the observation statistics of the explanation entries from ``explanations``,
+    for every position of the window; the task observation's statistics and the shared
+    count are kept (see the module docstring for why a swap needs this).
+
+    :param venv: the agent's environment; only a ``VecNormalize`` that normalises
+        observations has statistics to set.
+    :param layout: the observation layout of the explanations.
+    :param explanations: (N, explanation_size) explanations of the new tree on recent agent
+        inputs; with N = 0 the entries start over at mean 0 and variance 1.
+    :return: whether statistics were set.
+    """
+    if not isinstance(venv, VecNormalize) or not venv.norm_obs:
+        return False
+    e = np.asarray(explanations, dtype=np.float64)
+    if e.ndim != 2 or e.shape[1] != layout.explanation_size:
+        raise RewardError(f"explanations must be (N, {layout.explanation_size}), got {e.shape}")
+    rms = venv.obs_rms
+    if rms.mean.shape != (layout.size,):
+        raise RewardError(f"the normaliser has {rms.mean.shape} statistics, the layout {layout.size} entries")
+    if e.shape[0]:
+        e = np.nan_to_num(e, nan=0.0, posinf=0.0, neginf=0.0)
+        mean, var = e.mean(axis=0), e.var(axis=0)
+    else:
+        mean, var = np.zeros(layout.explanation_size), np.ones(layout.explanation_size)
+    rms.mean[layout.obs_dim:] = np.tile(mean, layout.window)
+    rms.var[layout.obs_dim:] = np.tile(var, layout.window)
+    return True

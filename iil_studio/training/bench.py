@@ -186,6 +186,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"refit discovery budget (default {d.refit_seconds:g})")
     p.add_argument("--normalize-reward", action="store_true",
                    help="every method: the task reward divided by the running std of its returns")
+    p.add_argument("--explanation-statistics", choices=("refit", "running"), default=d.explanation_statistics,
+                   help="methods with explanations: their whitening set from each new tree (refit) or kept "
+                        f"running across trees (running; default {d.explanation_statistics})")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 
@@ -210,6 +213,7 @@ def run(args: argparse.Namespace) -> int:
     configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            normalize_reward=args.normalize_reward, snapshot_every=0,
+                           explanation_statistics=args.explanation_statistics,
                            checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"

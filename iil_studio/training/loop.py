@@ -51,7 +51,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
-from iil_studio.agent.algorithms import ALGORITHMS, METHODS, make_agent
+from iil_studio.agent.algorithms import ALGORITHMS, METHODS, make_agent, restart_explanation_statistics
 from iil_studio.agent.gail_reward import GailRewardWrapper
 from iil_studio.agent.symbolic_reward import DEFAULT_BETA, SymbolicRewardWrapper
 from iil_studio.demonstrations import bundled_demonstrations, load_demonstrations
@@ -62,7 +62,7 @@ from iil_studio.rollouts import Rollout, RolloutRecorder
 from iil_studio.symbolic.edits import format_diff
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.evaluate import BatchEvaluator, evaluate
-from iil_studio.symbolic.explain import explanation_indices, explanation_paths
+from iil_studio.symbolic.explain import explain, explanation_indices, explanation_paths
 from iil_studio.symbolic.files import validate_reward
 from iil_studio.symbolic.text import to_infix
 from iil_studio.symbolic.tree import InputSpace, Reward, as_tree, format_path
@@ -97,6 +97,14 @@ class TrainingError(RewardError):
     """A training run that cannot start or continue (bad config, missing data, bad session)."""
 
 
+#: What a setting added after sessions were already being written read as in those
+#: sessions (the behaviour they ran with), where :meth:`TrainConfig.from_dict` finds it missing.
+LEGACY_SETTINGS: dict[str, Any] = {"explanation_statistics": "running"}
+#: Latest agent inputs that a new tree's explanation statistics are estimated from: ten
+#: epochs of the current policy, enough for a variance and quick to explain (milliseconds).
+EXPLANATION_SAMPLES = 10_240
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """What to train. Defaults are the paper's where it gives one.
@@ -121,6 +129,12 @@ class TrainConfig:
     :param discovery_seconds: wall-clock budget of the first discovery.
     :param refit_seconds: budget of each fine-tuning discovery.
     :param discovery_mode: ``"hierarchical"`` (Algorithm 1) or ``"flat"``.
+    :param explanation_statistics: how the explanation entries of the observation are
+        whitened (methods with explanations): ``"refit"`` sets their statistics from each new
+        tree's explanations on the agent's latest inputs when it is swapped in
+        (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`); ``"running"``
+        keeps ``VecNormalize``'s running statistics across trees, as sessions made before
+        this setting existed did (their config lacks it and reads as ``"running"``).
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -146,6 +160,7 @@ class TrainConfig:
     discovery_seconds: float = 30.0
     refit_seconds: float = 10.0
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
+    explanation_statistics: Literal["refit", "running"] = "refit"
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -172,6 +187,9 @@ class TrainConfig:
                 raise TrainingError(f"{name} must be a non-negative number, got {v!r}")
         if self.discovery_mode not in ("hierarchical", "flat"):
             raise TrainingError(f"discovery_mode must be 'hierarchical' or 'flat', got {self.discovery_mode!r}")
+        if self.explanation_statistics not in ("refit", "running"):
+            raise TrainingError("explanation_statistics must be 'refit' or 'running', "
+                                f"got {self.explanation_statistics!r}")
         if METHODS[self.method].tree_source is not None or METHODS[self.method].gail_reward:
             if self.warmup_steps < 1:
                 raise TrainingError(f"method {self.method} needs warmup_steps >= 1 to fill the policy buffer")
@@ -187,7 +205,7 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise TrainingError(f"unknown training setting(s): {', '.join(unknown)}")
-        return cls(**data)
+        return cls(**{**LEGACY_SETTINGS, **data})
 
     def outcome_settings(self) -> dict[str, Any]:
         """:meth:`to_dict` less the settings this run's method never reads (PPO has no
@@ -201,6 +219,8 @@ class TrainConfig:
         unused: set[str] = {"checkpoint_every"}
         if not m.symbolic_bonus:
             unused.add("beta")
+        if not m.explanations:
+            unused.add("explanation_statistics")
         if not m.needs_tree:
             unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode"}
         if not self.uses_expert:
@@ -605,6 +625,20 @@ class TrainingLoop:
         m = fit_metrics(evaluate(reward, self.dataset.X), self.dataset.cost)
         return {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement}
 
+    def _restart_explanation_statistics(self, reward: Reward) -> None:
+        """Whiten the explanation entries for ``reward``: statistics of its explanations on
+        the last :data:`EXPLANATION_SAMPLES` agent inputs (the current policy's states)."""
+        w = self.reward_wrappers[0]
+        layout = w.explanation_layout
+        assert layout is not None
+        e = np.zeros((0, layout.explanation_size))
+        if self.buffer is not None and len(self.buffer):
+            obs, act = self.buffer.latest(EXPLANATION_SAMPLES)
+            x = np.concatenate((obs, act), axis=1).astype(np.float64)
+            e = np.clip(np.nan_to_num(explain(reward, x, w.depth), nan=0.0, posinf=0.0, neginf=0.0),
+                        -w.value_bound, w.value_bound)
+        restart_explanation_statistics(self.venv, layout, e)
+
     def _install(self, reward: Reward, source: str, *, author: str = "", **metadata: Any) -> None:
         """Make ``reward`` the next version: store it, swap it into every environment, tell."""
         parent, old = self.version, self.reward
@@ -617,6 +651,8 @@ class TrainingLoop:
         for w in self.reward_wrappers:
             # Before the first tree the bonus was 0 and its statistics say so; start them over.
             w.set_reward(reward, version, reset_statistics=old is None)
+        if self.method.explanations and self.config.explanation_statistics == "refit":
+            self._restart_explanation_statistics(reward)
         for r in self.recorders:
             r.reward_version = version
         self.version, self.reward, self.fit = version, reward, fit
