@@ -1,0 +1,76 @@
+"""How the explanations reach the policy: their whitened spread at a session's checkpoint.
+
+    python benchmarks/bench_whitening.py SESSION [SESSION ...] [--samples 20480] [--json PATH]
+
+Each SESSION is a training session folder of a method with explanations (``iil-re``,
+``iil-e``) with a checkpoint. The tree in force at the checkpoint is explained on the last
+``--samples`` agent inputs of its policy buffer, and each explanation slot is whitened with
+the checkpoint's ``VecNormalize`` statistics and clipped to ±10, as the policy sees it. A
+slot whose node varies (std > 1e-6 before whitening) should come out with a standard
+deviation near 1: far below, its statistics belong to other nodes and the input is squashed
+towards a constant; far above, it is inflated towards the clip. Prints, per session, the
+live slots, how many are squashed (whitened std < 0.5) or inflated (> 2), and the median.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import statistics
+from pathlib import Path
+
+import numpy as np
+from common import write_json
+
+from iil_studio.symbolic.explain import explain, explanation_size
+from iil_studio.training.loop import LEGACY_SETTINGS
+from iil_studio.training.session import Session
+
+SQUASHED, INFLATED = 0.5, 2.0
+
+
+def run_session(folder: Path, samples: int) -> dict:
+    """The whitened spread of each live explanation slot at the session's checkpoint."""
+    session = Session.open(folder.name, folder.parent)
+    if not session.has_checkpoint():
+        raise SystemExit(f"{folder}: no checkpoint to read")
+    ck = session.checkpoint
+    state = json.loads((ck / "state.json").read_text())
+    version = next((v for v in session.reward_versions() if v.version == state["version"]), None)
+    if version is None:
+        raise SystemExit(f"{folder}: reward version {state['version']} of the checkpoint is not stored")
+    with open(ck / "vecnormalize.pkl", "rb") as f:
+        rms = pickle.load(f).obs_rms  # a checkpoint our own loop wrote (VecNormalize.save)
+    with np.load(ck / "policy_buffer.npz") as buf:
+        x = np.concatenate((buf["obs"][-samples:], buf["act"][-samples:]), axis=1).astype(np.float64)
+    e = explain(version.reward, x)
+    p = explanation_size()
+    newest = slice(rms.mean.shape[0] - p, rms.mean.shape[0])  # the window's last position, e_{t-1}
+    z = np.clip((e - rms.mean[newest]) / np.sqrt(rms.var[newest] + 1e-8), -10.0, 10.0)
+    live = [j for j in range(p) if e[:, j].std() > 1e-6]
+    spread = [float(z[:, j].std()) for j in live]
+    return {"session": folder.name, "step": int(state["step"]), "version": int(state["version"]),
+            "explanation_statistics": {**LEGACY_SETTINGS, **session.config}["explanation_statistics"],
+            "live_slots": len(live), "squashed": sum(s < SQUASHED for s in spread),
+            "inflated": sum(s > INFLATED for s in spread),
+            "median_std": statistics.median(spread) if spread else float("nan"),
+            "min_std": min(spread) if spread else float("nan"), "per_slot_std": dict(zip(live, spread))}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sessions", nargs="+", type=Path)
+    ap.add_argument("--samples", type=int, default=20_480)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    rows = [run_session(folder, args.samples) for folder in args.sessions]
+    for r in rows:
+        print(f"{r['session']} ({r['explanation_statistics']}, step {r['step']:,}, version {r['version']}): "
+              f"{r['live_slots']} live slots, {r['squashed']} squashed (std < {SQUASHED}), {r['inflated']} inflated "
+              f"(> {INFLATED}), whitened std median {r['median_std']:.2f}, lowest {r['min_std']:.2f}")
+    write_json(args.json, {"samples": args.samples, "sessions": rows})
+
+
+if __name__ == "__main__":
+    main()
