@@ -24,7 +24,7 @@ import numpy as np
 from common import write_json
 
 from iil_studio.symbolic.explain import explain, explanation_size
-from iil_studio.training.loop import LEGACY_SETTINGS
+from iil_studio.training.loop import TrainConfig
 from iil_studio.training.session import Session
 
 SQUASHED, INFLATED = 0.5, 2.0
@@ -50,8 +50,8 @@ def run_session(folder: Path, samples: int) -> dict:
     z = np.clip((e - rms.mean[newest]) / np.sqrt(rms.var[newest] + 1e-8), -10.0, 10.0)
     live = [j for j in range(p) if e[:, j].std() > 1e-6]
     spread = [float(z[:, j].std()) for j in live]
-    return {"session": folder.name, "step": int(state["step"]), "version": int(state["version"]),
-            "explanation_statistics": {**LEGACY_SETTINGS, **session.config}["explanation_statistics"],
+    return {"session": folder.name, "folder": str(folder), "step": int(state["step"]), "version": int(state["version"]),
+            "explanation_statistics": TrainConfig.from_dict(session.config).explanation_statistics,
             "live_slots": len(live), "squashed": sum(s < SQUASHED for s in spread),
             "inflated": sum(s > INFLATED for s in spread),
             "median_std": statistics.median(spread) if spread else float("nan"),

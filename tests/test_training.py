@@ -34,7 +34,7 @@ from iil_studio.training import (
     TrainingError,
     TrainingLoop,
 )
-from iil_studio.training.loop import EXPLANATION_SAMPLES, LEGACY_SETTINGS
+from iil_studio.training.loop import EXPLANATION_SAMPLES
 
 PENDULUM = "InvertedPendulum-v5"
 FAST = dict(n_steps=256, batch_size=64, epoch_steps=256, warmup_steps=512, discovery_seconds=2.0,
@@ -65,7 +65,7 @@ class Log:
 def trained(tmp_path_factory):
     """One real iil-re run on InvertedPendulum with a session, shared by several tests."""
     root = tmp_path_factory.mktemp("sessions")
-    cfg = fast_config()
+    cfg = fast_config(explanation_statistics="refit")
     session = Session.create("pendulum", cfg.to_dict(), root)
     loop = TrainingLoop(cfg, session)
     log = Log(loop)
@@ -114,14 +114,14 @@ def test_each_new_tree_sets_the_whitening_of_its_explanations(trained):
         for w in range(layout.window):
             np.testing.assert_allclose(mean[n + w * p : n + (w + 1) * p], e.mean(0), rtol=1e-9, atol=1e-12)
             np.testing.assert_allclose(var[n + w * p : n + (w + 1) * p], e.var(0), rtol=1e-9, atol=1e-12)
-    # Sessions written before the setting existed kept running statistics, and still read so.
+    # Sessions written before the setting existed kept running statistics, the default, and read so.
     legacy = {k: v for k, v in loop.config.to_dict().items() if k != "explanation_statistics"}
-    assert TrainConfig.from_dict(legacy).explanation_statistics == LEGACY_SETTINGS["explanation_statistics"] == "running"
+    assert TrainConfig.from_dict(legacy).explanation_statistics == TrainConfig().explanation_statistics == "running"
     assert loop.config.explanation_statistics == "refit"
 
 
 def test_running_explanation_statistics_are_left_to_vecnormalize(tmp_path):
-    cfg = fast_config(steps=512, refit_every=100, explanation_statistics="running")
+    cfg = fast_config(steps=512, refit_every=100)
     loop = TrainingLoop(cfg)
     seen = []
     loop.subscribe(lambda e: seen.append(loop.venv.obs_rms.var.copy()) if isinstance(e, NewRewardVersion) else None)
@@ -338,7 +338,7 @@ def test_config_errors_name_the_problem():
         TrainConfig(env=PENDULUM, steps=0)
     with pytest.raises(TrainingError, match="unknown training setting"):
         TrainConfig.from_dict({"env": PENDULUM, "colour": "red"})
-    with pytest.raises(TrainingError, match="explanation_statistics must be 'refit' or 'running', got 'fresh'"):
+    with pytest.raises(TrainingError, match="explanation_statistics must be 'running' or 'refit', got 'fresh'"):
         TrainConfig(env=PENDULUM, explanation_statistics="fresh")
 
 
@@ -505,7 +505,7 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert TrainConfig(env=PENDULUM, method="ppo", beta=0.05).outcome_settings() == ppo.outcome_settings()
     assert TrainConfig(env=PENDULUM, method="iil-r", beta=0.05).outcome_settings() != iil_r.outcome_settings()
     assert "explanation_statistics" not in iil_r.outcome_settings() and "explanation_statistics" in iil_e.outcome_settings()
-    assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="running").outcome_settings()
+    assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="refit").outcome_settings()
             != TrainConfig(env=PENDULUM, method="iil-re").outcome_settings())
 
 

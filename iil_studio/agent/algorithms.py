@@ -26,7 +26,8 @@ over every tree of the run, and with a count in the hundreds of thousands they t
 longer than a refit period to move. A slot whose earlier nodes ranged widely is squashed
 to a near-constant input (on a 10^6-step Walker2d run, 4 of its 14 live slots reached the
 policy with a standard deviation under 0.15). :func:`restart_explanation_statistics` sets
-those entries from the new tree's explanations on the agent's latest inputs at each swap.
+those entries from the new tree's explanations on the agent's latest inputs; the training
+loop calls it at each swap with ``TrainConfig(explanation_statistics="refit")``.
 """
 
 from __future__ import annotations

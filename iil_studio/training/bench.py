@@ -186,9 +186,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"refit discovery budget (default {d.refit_seconds:g})")
     p.add_argument("--normalize-reward", action="store_true",
                    help="every method: the task reward divided by the running std of its returns")
-    p.add_argument("--explanation-statistics", choices=("refit", "running"), default=d.explanation_statistics,
-                   help="methods with explanations: their whitening set from each new tree (refit) or kept "
-                        f"running across trees (running; default {d.explanation_statistics})")
+    p.add_argument("--explanation-statistics", choices=("running", "refit"), default=d.explanation_statistics,
+                   help="methods with explanations: their whitening kept running across trees (running) or set "
+                        f"from each new tree (refit); default {d.explanation_statistics}")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 

@@ -46,9 +46,9 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical")
     p.add_argument("--normalize-reward", action="store_true",
                    help="divide the task reward by the running std of its returns before the bonus is added")
-    p.add_argument("--explanation-statistics", choices=("refit", "running"), default=None,
-                   help="whiten the explanations with statistics set from each new tree (refit, the default) "
-                        "or with running statistics kept across trees (running)")
+    p.add_argument("--explanation-statistics", choices=("running", "refit"), default=None,
+                   help="whiten the explanations with running statistics kept across trees (running, the "
+                        "default) or with statistics set from each new tree when it is swapped in (refit)")
     p.add_argument("--demonstrations", type=Path, default=None, metavar="NPZ",
                    help="expert demonstrations (default: the bundled ones for the task)")
     p.add_argument("--session", default=None, metavar="NAME", help="session name (new: created; existing: resumed)")
@@ -78,14 +78,15 @@ def open_or_create_session(args: argparse.Namespace, prefix: str,
     """The session ``args.session``: opened if it exists (options that would change its
     config are refused), else created from the options over ``defaults`` over
     :class:`~iil_studio.training.loop.TrainConfig`'s. Returns (session, resumed)."""
-    from iil_studio.training.loop import LEGACY_SETTINGS, TrainConfig, TrainingError
+    from iil_studio.training.loop import TrainConfig, TrainingError
     from iil_studio.training.session import Session
 
     given = config_from_args(args)
     name = args.session or f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     if Session.exists(name, args.sessions_dir):
         session = Session.open(name, args.sessions_dir)
-        stored = {**LEGACY_SETTINGS, **session.config}
+        # A setting added since the session was made takes its default, as on resume.
+        stored = {**TrainConfig().to_dict(), **session.config}
         clash = {k: v for k, v in given.items() if k != "steps" and stored.get(k) != v}
         if clash:
             k = sorted(clash)[0]

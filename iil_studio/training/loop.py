@@ -97,9 +97,6 @@ class TrainingError(RewardError):
     """A training run that cannot start or continue (bad config, missing data, bad session)."""
 
 
-#: What a setting added after sessions were already being written read as in those
-#: sessions (the behaviour they ran with), where :meth:`TrainConfig.from_dict` finds it missing.
-LEGACY_SETTINGS: dict[str, Any] = {"explanation_statistics": "running"}
 #: Latest agent inputs that a new tree's explanation statistics are estimated from: ten
 #: epochs of the current policy, enough for a variance and quick to explain (milliseconds).
 EXPLANATION_SAMPLES = 10_240
@@ -130,11 +127,12 @@ class TrainConfig:
     :param refit_seconds: budget of each fine-tuning discovery.
     :param discovery_mode: ``"hierarchical"`` (Algorithm 1) or ``"flat"``.
     :param explanation_statistics: how the explanation entries of the observation are
-        whitened (methods with explanations): ``"refit"`` sets their statistics from each new
-        tree's explanations on the agent's latest inputs when it is swapped in
-        (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`); ``"running"``
-        keeps ``VecNormalize``'s running statistics across trees, as sessions made before
-        this setting existed did (their config lacks it and reads as ``"running"``).
+        whitened (methods with explanations): ``"running"`` keeps ``VecNormalize``'s running
+        statistics across trees, as every run before this setting existed did; ``"refit"``
+        sets them from each new tree's explanations on the agent's latest inputs when it is
+        swapped in (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`).
+        The default stays ``"running"``: ``"refit"`` whitens every slot correctly but, in the
+        four 10^6-step runs measured (README), did not train better.
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -160,7 +158,7 @@ class TrainConfig:
     discovery_seconds: float = 30.0
     refit_seconds: float = 10.0
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
-    explanation_statistics: Literal["refit", "running"] = "refit"
+    explanation_statistics: Literal["running", "refit"] = "running"
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -187,8 +185,8 @@ class TrainConfig:
                 raise TrainingError(f"{name} must be a non-negative number, got {v!r}")
         if self.discovery_mode not in ("hierarchical", "flat"):
             raise TrainingError(f"discovery_mode must be 'hierarchical' or 'flat', got {self.discovery_mode!r}")
-        if self.explanation_statistics not in ("refit", "running"):
-            raise TrainingError("explanation_statistics must be 'refit' or 'running', "
+        if self.explanation_statistics not in ("running", "refit"):
+            raise TrainingError("explanation_statistics must be 'running' or 'refit', "
                                 f"got {self.explanation_statistics!r}")
         if METHODS[self.method].tree_source is not None or METHODS[self.method].gail_reward:
             if self.warmup_steps < 1:
@@ -205,7 +203,7 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise TrainingError(f"unknown training setting(s): {', '.join(unknown)}")
-        return cls(**{**LEGACY_SETTINGS, **data})
+        return cls(**data)
 
     def outcome_settings(self) -> dict[str, Any]:
         """:meth:`to_dict` less the settings this run's method never reads (PPO has no
