@@ -633,8 +633,8 @@ class TrainingLoop:
         if self.buffer is not None and len(self.buffer):
             obs, act = self.buffer.latest(EXPLANATION_SAMPLES)
             x = np.concatenate((obs, act), axis=1).astype(np.float64)
-            e = np.clip(np.nan_to_num(explain(reward, x, w.depth), nan=0.0, posinf=0.0, neginf=0.0),
-                        -w.value_bound, w.value_bound)
+            # The evaluator never returns a non-finite value; the bound is the wrapper's clip.
+            e = np.clip(explain(reward, x, w.depth), -w.value_bound, w.value_bound)
         restart_explanation_statistics(self.venv, layout, e)
 
     def _install(self, reward: Reward, source: str, *, author: str = "", **metadata: Any) -> None:
