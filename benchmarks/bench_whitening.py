@@ -5,7 +5,7 @@
 Each SESSION is a training session folder of a method with explanations (``iil-re``,
 ``iil-e``) with a checkpoint. The tree in force at the checkpoint is explained on the last
 ``--samples`` agent inputs of its policy buffer, and each explanation slot is whitened with
-the checkpoint's ``VecNormalize`` statistics and clipped to ±10, as the policy sees it. A
+the checkpoint's ``VecNormalize`` (its statistics, epsilon and clip), as the policy sees it. A
 slot whose node varies (std > 1e-6 before whitening) should come out with a standard
 deviation near 1: far below, its statistics belong to other nodes and the input is squashed
 towards a constant; far above, it is inflated towards the clip. Prints, per session, the
@@ -41,13 +41,15 @@ def run_session(folder: Path, samples: int) -> dict:
     if version is None:
         raise SystemExit(f"{folder}: reward version {state['version']} of the checkpoint is not stored")
     with open(ck / "vecnormalize.pkl", "rb") as f:
-        rms = pickle.load(f).obs_rms  # a checkpoint our own loop wrote (VecNormalize.save)
+        vecnormalize = pickle.load(f)  # a checkpoint our own loop wrote (VecNormalize.save)
+    rms = vecnormalize.obs_rms
     with np.load(ck / "policy_buffer.npz") as buf:
         x = np.concatenate((buf["obs"][-samples:], buf["act"][-samples:]), axis=1).astype(np.float64)
     e = explain(version.reward, x)
     p = explanation_size()
     newest = slice(rms.mean.shape[0] - p, rms.mean.shape[0])  # the window's last position, e_{t-1}
-    z = np.clip((e - rms.mean[newest]) / np.sqrt(rms.var[newest] + 1e-8), -10.0, 10.0)
+    clip = vecnormalize.clip_obs
+    z = np.clip((e - rms.mean[newest]) / np.sqrt(rms.var[newest] + vecnormalize.epsilon), -clip, clip)
     live = [j for j in range(p) if e[:, j].std() > 1e-6]
     spread = [float(z[:, j].std()) for j in live]
     return {"session": folder.name, "folder": str(folder), "step": int(state["step"]), "version": int(state["version"]),

@@ -132,7 +132,7 @@ class TrainConfig:
         sets them from each new tree's explanations on the agent's latest inputs when it is
         swapped in (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`).
         The default stays ``"running"``: ``"refit"`` whitens every slot correctly but, in the
-        four 10^6-step runs measured (README), did not train better.
+        10^6-step runs measured both ways (README), did not train better.
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
