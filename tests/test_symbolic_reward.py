@@ -220,7 +220,8 @@ def test_action_or_observation_of_the_wrong_size_is_refused():
 
 
 class _StridedEnv(gym.Env):
-    """Observations as strided, reversed or float32 views: not what the direct call takes."""
+    """Observations as contiguous, strided or reversed float64 views (the direct call) and as
+    float32 copies (numba's dispatch)."""
 
     observation_space = spaces.Box(-np.inf, np.inf, (3,), np.float64)
     action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
@@ -241,8 +242,8 @@ class _StridedEnv(gym.Env):
 
 
 def test_every_dtype_and_layout_of_obs_and_act_gives_the_same_reward():
-    # The wrapper calls its compiled step directly only for its spaces' dtypes and contiguous
-    # arrays; anything else must take numba's dispatch and give the same numbers.
+    # The wrapper calls its compiled step directly only for 1-D arrays of its spaces' dtypes,
+    # in any layout; anything else must take numba's dispatch and give the same numbers.
     tree = parse("s0 * 10 + s1 + s2 * 0.5 + s3 - s4 * 3")
     typed = SymbolicRewardWrapper(_StridedEnv(), tree, explanations=True, window=2)
     other = SymbolicRewardWrapper(_StridedEnv(), tree, explanations=True, window=2)

@@ -152,8 +152,8 @@ def _direct(kernel: Any, *arg_types: types.Type) -> Any:
         return kernel
 
 
-def _array(dtype: np.dtype) -> types.Array:
-    return types.Array(from_dtype(np.dtype(dtype)), 1, "C")
+def _array(dtype: np.dtype, layout: str = "C") -> types.Array:
+    return types.Array(from_dtype(np.dtype(dtype)), 1, layout)
 
 
 class _Setting:
@@ -258,9 +258,11 @@ class SymbolicRewardWrapper(gym.Wrapper):
         self._out_size = self._obs_dim + window * size
         self._out_dtype = obs_space.dtype
         # The compiled steps for the spaces' dtypes (what a VecEnv passes), called directly;
-        # anything else (other dtypes, strided arrays) goes through numba's dispatch.
+        # anything else (other dtypes, lists, 2-D arrays) goes through numba's dispatch.
         self._act_dtype, self._obs_dtype = np.dtype(act_space.dtype), np.dtype(obs_space.dtype)
-        typed = (_array(np.int64), _array(np.float64), _array(self._act_dtype), _array(self._obs_dtype),
+        # Any layout ("A") for the action and observation, so that telling whether a step
+        # can take the direct call needs no look at their strides.
+        typed = (_array(np.int64), _array(np.float64), _array(self._act_dtype, "A"), _array(self._obs_dtype, "A"),
                  types.float64, types.boolean)
         self._direct_step = _direct(_step, *typed)
         self._direct_explained = _direct(_step_explained, *typed, _array(self._out_dtype))
@@ -379,7 +381,7 @@ class SymbolicRewardWrapper(gym.Wrapper):
         task_reward = float(task_reward)
         # One compiled call per step: see "Cost" in the module docstring.
         typed = (type(obs) is np.ndarray and act.dtype is self._act_dtype and obs.dtype is self._obs_dtype
-                 and obs.ndim == 1 and act.flags.c_contiguous and obs.flags.c_contiguous)
+                 and obs.ndim == 1)
         if self.explanations:
             out = np.empty(self._out_size, dtype=self._out_dtype)
             reward, b, nonfinite, guarded = (self._direct_explained if typed else _step_explained)(
