@@ -50,9 +50,16 @@ def _close(got: np.ndarray, want: np.ndarray, rtol: float, atol: float) -> np.nd
 def test_float64_batch_matches_naive(trees: list[Tree], X: np.ndarray, naive: np.ndarray) -> None:
     res = BatchEvaluator(X, np.float64).evaluate(trees)
     ok = _close(res.values, naive, rtol=1e-9, atol=1e-12)
-    # libm and numpy may differ in the last bit of sin/exp/...; a comparison between two
-    # such values can then flip. Allow a few per million.
-    assert ok.mean() >= 1 - 1e-5, f"worst tree {np.argmin(ok.mean(axis=1))}, share {ok.mean()}"
+    # libm and numpy may differ in the last bit of sin/exp/...; a tree such as
+    # tan(mult_by_10(n2(... exp(...)))) amplifies that bit past any tolerance, by how much
+    # depending on the CPU's math library. Such a value is not determined to 1e-9 by the
+    # tree at all: the reference itself moves past the tolerance when the inputs move one
+    # ulp. Compare only the determined values, of which a comparison flipped by a last-bit
+    # difference may still spoil a few per million; and keep them the great majority.
+    moved = np.stack([evaluate_naive(t, np.nextafter(X, np.inf)) for t in trees])
+    determined = _close(moved, naive, rtol=1e-9, atol=1e-12)
+    assert determined.mean() >= 0.99
+    assert ok[determined].mean() >= 1 - 1e-5, f"worst tree {np.argmin(ok.mean(axis=1))}, share {ok[determined].mean()}"
     assert np.all(np.isfinite(res.values))
 
 
