@@ -59,7 +59,7 @@ def test_float64_batch_matches_naive(trees: list[Tree], X: np.ndarray, naive: np
     moved = np.stack([evaluate_naive(t, np.nextafter(X, np.inf)) for t in trees])
     determined = _close(moved, naive, rtol=1e-9, atol=1e-12)
     assert determined.mean() >= 0.99
-    assert ok[determined].mean() >= 1 - 1e-5, f"worst tree {np.argmin(ok.mean(axis=1))}, share {ok[determined].mean()}"
+    assert ok[determined].mean() >= 1 - 1e-5, f"worst tree {np.argmin((ok | ~determined).mean(axis=1))}, share {ok[determined].mean()}"
     assert np.all(np.isfinite(res.values))
 
 
