@@ -12,6 +12,7 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
 from iil_studio.agent import SymbolicRewardWrapper, steps_per_second
+from iil_studio.agent.symbolic_reward import bonus_return_statistics
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.explain import explain, explanation_size
 from iil_studio.symbolic.text import parse
@@ -259,3 +260,40 @@ def test_every_dtype_and_layout_of_obs_and_act_gives_the_same_reward():
         assert info_a["symbolic_bonus"] == pytest.approx(x[0] * 10 + x[1] + x[2] * 0.5 + x[3] - x[4] * 3)
         assert info_b["symbolic_bonus"] == info_a["symbolic_bonus"] and r_b == r_a
         np.testing.assert_array_equal(obs_b, obs_a)
+
+
+def test_bonus_return_statistics_match_the_wrappers_running_statistics():
+    # HalfCheetah never terminates, so 400 random steps are one stream of returns, as the
+    # estimate assumes; from fresh statistics the live update pools the same returns.
+    inputs = task_inputs("HalfCheetah-v5")
+    env = SymbolicRewardWrapper(gym.make("HalfCheetah-v5"), parse("tanh(forward_velocity * 3) + front_tip_angle", inputs))
+    bonus = np.array([info["symbolic_bonus"] for *_, info in _rollout(env, 400)])
+    ret, mean, var, count = env.get_statistics()
+    est_mean, est_var, est_count = bonus_return_statistics(bonus, 0.99)
+    assert est_count == 400 and count == pytest.approx(400, abs=1e-3)
+    assert est_mean == pytest.approx(mean, rel=1e-6) and est_var == pytest.approx(var, rel=1e-5)
+    # The running return R_399 is the last of the returns the estimate pooled.
+    r = 0.0
+    for b in bonus:
+        r = 0.99 * r + b
+    assert ret == pytest.approx(r, rel=1e-9)
+
+
+def test_estimated_statistics_set_the_scale_of_the_next_bonus():
+    env = _wrapped("pole_angle * 0.5 + cart_force", beta=0.3)
+    env.reset(seed=0)
+    env.step(np.array([0.1], dtype=np.float32))
+    ret = env.get_statistics()[0]
+    bonus = np.array([0.0, 100.0, -50.0, np.nan, np.inf, 2e6])
+    env.estimate_statistics(bonus)
+    mean, var, count = bonus_return_statistics(bonus, 0.99)
+    # Non-finite values count as 0 and huge ones are clipped, as in the step.
+    assert (mean, var, count) == bonus_return_statistics(np.array([0.0, 100.0, -50.0, 0.0, 0.0, 1e6]), 0.99)
+    assert env.get_statistics() == [ret, mean, var, count] and count == 6
+    assert env.bonus_std == pytest.approx(np.sqrt(var + 1e-8))
+    env.estimate_statistics(np.zeros(0))
+    assert env.get_statistics() == [ret, 0.0, 1.0, 1e-4]
+    with pytest.raises(RewardError, match="gamma must lie in"):
+        bonus_return_statistics(bonus, 1.5)
+    with pytest.raises(RewardError, match="at least one value"):
+        bonus_return_statistics(np.zeros(0), 0.99)

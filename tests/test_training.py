@@ -65,17 +65,19 @@ class Log:
 def trained(tmp_path_factory):
     """One real iil-re run on InvertedPendulum with a session, shared by several tests."""
     root = tmp_path_factory.mktemp("sessions")
-    cfg = fast_config(explanation_statistics="refit")
+    cfg = fast_config(explanation_statistics="refit", bonus_statistics="refit")
     session = Session.create("pendulum", cfg.to_dict(), root)
     loop = TrainingLoop(cfg, session)
     log = Log(loop)
     loop.whitening = []  # the explanation entries' statistics as each new version is swapped in
+    loop.bonus_statistics = []  # and the bonus normaliser's
 
     def note_whitening(event) -> None:
         if isinstance(event, NewRewardVersion):
             rms = loop.venv.obs_rms
             obs, act = loop.buffer.latest(EXPLANATION_SAMPLES)
             loop.whitening.append((event.reward, rms.mean.copy(), rms.var.copy(), np.concatenate((obs, act), 1)))
+            loop.bonus_statistics.append(loop.reward_wrappers[0].get_statistics())
 
     loop.subscribe(note_whitening)
     reason = loop.run()
@@ -118,6 +120,32 @@ def test_each_new_tree_sets_the_whitening_of_its_explanations(trained):
     legacy = {k: v for k, v in loop.config.to_dict().items() if k != "explanation_statistics"}
     assert TrainConfig.from_dict(legacy).explanation_statistics == TrainConfig().explanation_statistics == "running"
     assert loop.config.explanation_statistics == "refit"
+
+
+def test_each_new_tree_sets_the_normalisation_of_its_bonus(trained):
+    from iil_studio.agent.symbolic_reward import bonus_return_statistics
+    from iil_studio.symbolic.evaluate import evaluate
+
+    loop, _, _, _, _ = trained
+    assert len(loop.bonus_statistics) == len(loop.whitening) >= 2
+    for (reward, _, _, x), stats in zip(loop.whitening, loop.bonus_statistics, strict=True):
+        want = bonus_return_statistics(evaluate(reward, x.astype(np.float64)), 0.99)
+        np.testing.assert_allclose(stats[1:], want, rtol=1e-9)
+        assert stats[3] == x.shape[0] > 0
+    legacy = {k: v for k, v in loop.config.to_dict().items() if k != "bonus_statistics"}
+    assert TrainConfig.from_dict(legacy).bonus_statistics == TrainConfig().bonus_statistics == "running"
+
+
+def test_running_bonus_statistics_carry_over_a_swap():
+    cfg = fast_config(method="iil-r", steps=768, refit_every=1)
+    loop = TrainingLoop(cfg)
+    seen = []
+    loop.subscribe(lambda e: seen.append(loop.reward_wrappers[0].get_statistics())
+                   if isinstance(e, NewRewardVersion) else None)
+    loop.run()
+    # The first tree starts from fresh statistics; every later one keeps the count so far.
+    assert len(seen) >= 2 and seen[0][1:] == [0.0, 1.0, 1e-4]
+    assert all(later[3] > 256 for later in seen[1:])
 
 
 def test_running_explanation_statistics_are_left_to_vecnormalize(tmp_path):
@@ -340,6 +368,8 @@ def test_config_errors_name_the_problem():
         TrainConfig.from_dict({"env": PENDULUM, "colour": "red"})
     with pytest.raises(TrainingError, match="explanation_statistics must be 'running' or 'refit', got 'fresh'"):
         TrainConfig(env=PENDULUM, explanation_statistics="fresh")
+    with pytest.raises(TrainingError, match="bonus_statistics must be 'running' or 'refit', got 'reset'"):
+        TrainConfig(env=PENDULUM, bonus_statistics="reset")
 
 
 def test_session_folder_errors(tmp_path):
@@ -505,6 +535,9 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert TrainConfig(env=PENDULUM, method="ppo", beta=0.05).outcome_settings() == ppo.outcome_settings()
     assert TrainConfig(env=PENDULUM, method="iil-r", beta=0.05).outcome_settings() != iil_r.outcome_settings()
     assert "explanation_statistics" not in iil_r.outcome_settings() and "explanation_statistics" in iil_e.outcome_settings()
+    assert "bonus_statistics" not in ppo.outcome_settings() and "bonus_statistics" in iil_r.outcome_settings()
+    assert (TrainConfig(env=PENDULUM, method="iil-r", bonus_statistics="refit").outcome_settings()
+            != iil_r.outcome_settings())
     assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="refit").outcome_settings()
             != TrainConfig(env=PENDULUM, method="iil-re").outcome_settings())
 

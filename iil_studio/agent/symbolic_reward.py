@@ -19,7 +19,12 @@ trains in:
   ``venv.env_method("set_reward", tree, version)``). The normalising statistics are kept across a swap by
   default (a fresh estimate would start from a handful of samples and inflate the first
   bonuses of the new tree up to the clip); ``set_reward(..., reset_statistics=True)``
-  starts them over when the new tree's scale is known to differ.
+  starts them over when the new tree's scale is known to differ, and
+  :meth:`SymbolicRewardWrapper.estimate_statistics` sets them from the new tree's bonus on
+  the agent's recent steps (``TrainConfig(bonus_statistics="refit")``): kept statistics
+  have counted every step of every earlier tree, so after 10^5 steps they hardly move, and a
+  new tree whose returns are ten times larger would keep a bonus ten times the weight
+  ``beta`` asks for.
 * **Explanations.** With ``explanations=True`` the observation becomes
   ``concat(o_t, e_{t-window}, ..., e_{t-1})``: the task observation followed by the
   explanations (:mod:`iil_studio.symbolic.explain`, the node values at depth ``<= depth`` in
@@ -81,6 +86,7 @@ __all__ = [
     "VALUE_BOUND",
     "ExplanationLayout",
     "SymbolicRewardWrapper",
+    "bonus_return_statistics",
     "steps_per_second",
 ]
 
@@ -340,6 +346,21 @@ class SymbolicRewardWrapper(gym.Wrapper):
             raise RewardError(f"invalid bonus statistics {list(stats)!r}")
         self._stats[:] = values
 
+    def estimate_statistics(self, bonus: np.ndarray) -> None:
+        """Set the normaliser's mean, variance and count from the discounted running returns
+        of ``bonus`` (:func:`bonus_return_statistics`), the current tree's raw values on the
+        agent's recent steps in time order, so that a new tree's ``b / sigma`` starts at its
+        own scale; the running return of the episode in progress is kept. With no values the
+        statistics start over (:meth:`reset_statistics`)."""
+        ret = float(self._stats[_RET])
+        b = np.asarray(bonus, dtype=np.float64).reshape(-1)
+        if b.size == 0:
+            self.reset_statistics()
+        else:
+            mean, var, count = bonus_return_statistics(b, self.gamma, value_bound=self.value_bound)
+            self._stats[_MEAN:] = (mean, var, count)
+        self._stats[_RET] = ret
+
     @property
     def bonus_std(self) -> float:
         """The current ``sigma`` that the bonus is divided by."""
@@ -469,6 +490,35 @@ def _step_explained(meta, f, act, obs, task_reward, done, out):
         src = q + ((head + 1 + i) % window) * size
         out[n + i * size : n + (i + 1) * size] = f[src : src + size]
     return res
+
+
+def bonus_return_statistics(bonus: np.ndarray, gamma: float, *,
+                            value_bound: float = VALUE_BOUND) -> tuple[float, float, float]:
+    """Mean, variance and count of the running returns ``R_t = gamma * R_{t-1} + b_t`` of a
+    time-ordered bonus sequence, the quantities :class:`SymbolicRewardWrapper` divides the
+    bonus by (values are clipped to ``±value_bound`` and non-finite ones count as 0, as in the
+    wrapper's step).
+
+    The sequence is treated as one stream: episode boundaries are not known in the policy
+    buffer, and with ``gamma = 0.99`` a return forgets a boundary within about 100 steps, so
+    the estimate is close for episodes much longer than that; the count it returns makes the
+    wrapper's live updates outweigh it after as many steps.
+
+    :param bonus: (N,) raw bonus values, oldest first; N >= 1.
+    :param gamma: the discount of the running return.
+    :param value_bound: bound of a raw value.
+    :return: ``(mean, var, count)`` for the normaliser.
+    """
+    from scipy.signal import lfilter
+
+    b = np.asarray(bonus, dtype=np.float64).reshape(-1)
+    if b.size == 0:
+        raise RewardError("bonus statistics need at least one value")
+    if not 0.0 <= gamma <= 1.0:
+        raise RewardError(f"gamma must lie in [0, 1], got {gamma}")
+    b = np.clip(np.nan_to_num(b, nan=0.0, posinf=0.0, neginf=0.0), -value_bound, value_bound)
+    returns = lfilter([1.0], [1.0, -gamma], b)
+    return float(returns.mean()), float(returns.var()), float(b.size)
 
 
 def steps_per_second(env: gym.Env, n: int, seed: int = 0) -> float:

@@ -189,6 +189,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--explanation-statistics", choices=("running", "refit"), default=d.explanation_statistics,
                    help="methods with explanations: their whitening kept running across trees (running) or set "
                         f"from each new tree (refit); default {d.explanation_statistics}")
+    p.add_argument("--bonus-statistics", choices=("running", "refit"), default=d.bonus_statistics,
+                   help="methods with a bonus: its normalisation kept running across trees (running) or set from "
+                        f"each new tree's returns (refit); default {d.bonus_statistics}")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 
@@ -214,6 +217,7 @@ def run(args: argparse.Namespace) -> int:
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            normalize_reward=args.normalize_reward, snapshot_every=0,
                            explanation_statistics=args.explanation_statistics,
+                           bonus_statistics=args.bonus_statistics,
                            checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"

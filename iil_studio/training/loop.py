@@ -133,6 +133,14 @@ class TrainConfig:
         swapped in (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`).
         The default stays ``"running"``: ``"refit"`` whitens every slot correctly but, in the
         10^6-step runs measured both ways (README), did not train better.
+    :param bonus_statistics: how the bonus is normalised across trees (methods with a
+        symbolic bonus): ``"running"`` keeps the running statistics of its returns across
+        swaps, as every run before this setting existed did (so they hardly move once they
+        have counted 10^5 steps, and a new tree's bonus keeps whatever scale its returns have
+        relative to the earlier trees'); ``"refit"`` sets them, at every swap, from the new
+        tree's bonus on the agent's latest transitions
+        (:meth:`~iil_studio.agent.symbolic_reward.SymbolicRewardWrapper.estimate_statistics`),
+        so that ``beta`` weighs every version alike.
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -159,6 +167,7 @@ class TrainConfig:
     refit_seconds: float = 10.0
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
     explanation_statistics: Literal["running", "refit"] = "running"
+    bonus_statistics: Literal["running", "refit"] = "running"
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -188,6 +197,8 @@ class TrainConfig:
         if self.explanation_statistics not in ("running", "refit"):
             raise TrainingError("explanation_statistics must be 'running' or 'refit', "
                                 f"got {self.explanation_statistics!r}")
+        if self.bonus_statistics not in ("running", "refit"):
+            raise TrainingError(f"bonus_statistics must be 'running' or 'refit', got {self.bonus_statistics!r}")
         if METHODS[self.method].tree_source is not None or METHODS[self.method].gail_reward:
             if self.warmup_steps < 1:
                 raise TrainingError(f"method {self.method} needs warmup_steps >= 1 to fill the policy buffer")
@@ -216,7 +227,7 @@ class TrainConfig:
         m = METHODS[self.method]
         unused: set[str] = {"checkpoint_every"}
         if not m.symbolic_bonus:
-            unused.add("beta")
+            unused |= {"beta", "bonus_statistics"}
         if not m.explanations:
             unused.add("explanation_statistics")
         if not m.needs_tree:
@@ -637,6 +648,16 @@ class TrainingLoop:
             e = np.clip(explain(reward, x, w.depth), -w.value_bound, w.value_bound)
         restart_explanation_statistics(self.venv, layout, e)
 
+    def _estimate_bonus_statistics(self, reward: Reward) -> None:
+        """Normalise the bonus of ``reward`` by the statistics of its returns on the last
+        :data:`EXPLANATION_SAMPLES` agent transitions (the current policy's steps)."""
+        b = np.zeros(0)
+        if self.buffer is not None and len(self.buffer):
+            obs, act = self.buffer.latest(EXPLANATION_SAMPLES)
+            b = evaluate(reward, np.concatenate((obs, act), axis=1).astype(np.float64))
+        for w in self.reward_wrappers:
+            w.estimate_statistics(b)
+
     def _install(self, reward: Reward, source: str, *, author: str = "", **metadata: Any) -> None:
         """Make ``reward`` the next version: store it, swap it into every environment, tell."""
         parent, old = self.version, self.reward
@@ -649,6 +670,8 @@ class TrainingLoop:
         for w in self.reward_wrappers:
             # Before the first tree the bonus was 0 and its statistics say so; start them over.
             w.set_reward(reward, version, reset_statistics=old is None)
+        if self.method.symbolic_bonus and self.config.bonus_statistics == "refit":
+            self._estimate_bonus_statistics(reward)
         if self.method.explanations and self.config.explanation_statistics == "refit":
             self._restart_explanation_statistics(reward)
         for r in self.recorders:
