@@ -133,11 +133,14 @@ def test_each_new_tree_sets_the_normalisation_of_its_bonus(trained):
         np.testing.assert_allclose(stats[1:], want, rtol=1e-9)
         assert stats[3] == x.shape[0] > 0
     legacy = {k: v for k, v in loop.config.to_dict().items() if k != "bonus_statistics"}
-    assert TrainConfig.from_dict(legacy).bonus_statistics == TrainConfig().bonus_statistics == "running"
+    # Sessions written before the setting existed ran with running statistics, and read so.
+    assert TrainConfig.from_dict(legacy).bonus_statistics == "running"
+    assert TrainConfig().bonus_statistics == "refit"
+    assert TrainConfig.from_dict(TrainConfig().to_dict()).bonus_statistics == "refit"
 
 
 def test_running_bonus_statistics_carry_over_a_swap():
-    cfg = fast_config(method="iil-r", steps=768, refit_every=1)
+    cfg = fast_config(method="iil-r", steps=768, refit_every=1, bonus_statistics="running")
     loop = TrainingLoop(cfg)
     seen = []
     loop.subscribe(lambda e: seen.append(loop.reward_wrappers[0].get_statistics())
@@ -536,7 +539,7 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert TrainConfig(env=PENDULUM, method="iil-r", beta=0.05).outcome_settings() != iil_r.outcome_settings()
     assert "explanation_statistics" not in iil_r.outcome_settings() and "explanation_statistics" in iil_e.outcome_settings()
     assert "bonus_statistics" not in ppo.outcome_settings() and "bonus_statistics" in iil_r.outcome_settings()
-    assert (TrainConfig(env=PENDULUM, method="iil-r", bonus_statistics="refit").outcome_settings()
+    assert (TrainConfig(env=PENDULUM, method="iil-r", bonus_statistics="running").outcome_settings()
             != iil_r.outcome_settings())
     assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="refit").outcome_settings()
             != TrainConfig(env=PENDULUM, method="iil-re").outcome_settings())

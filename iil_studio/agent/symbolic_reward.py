@@ -21,10 +21,10 @@ trains in:
   bonuses of the new tree up to the clip); ``set_reward(..., reset_statistics=True)``
   starts them over when the new tree's scale is known to differ, and
   :meth:`SymbolicRewardWrapper.estimate_statistics` sets them from the new tree's bonus on
-  the agent's recent steps (``TrainConfig(bonus_statistics="refit")``): kept statistics
-  have counted every step of every earlier tree, so after 10^5 steps they hardly move, and a
-  new tree whose returns are ten times larger would keep a bonus ten times the weight
-  ``beta`` asks for.
+  the agent's recent steps, which the training loop does at every swap by default
+  (``TrainConfig(bonus_statistics="refit")``): kept statistics have counted every step of
+  every earlier tree, so after 10^5 steps they hardly move, and a new tree whose returns
+  are ten times larger would keep a bonus ten times the weight ``beta`` asks for.
 * **Explanations.** With ``explanations=True`` the observation becomes
   ``concat(o_t, e_{t-window}, ..., e_{t-1})``: the task observation followed by the
   explanations (:mod:`iil_studio.symbolic.explain`, the node values at depth ``<= depth`` in

@@ -50,8 +50,8 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
                    help="whiten the explanations with running statistics kept across trees (running, the "
                         "default) or with statistics set from each new tree when it is swapped in (refit)")
     p.add_argument("--bonus-statistics", choices=("running", "refit"), default=None,
-                   help="normalise the bonus with running statistics kept across trees (running, the default) "
-                        "or with statistics set from each new tree's returns when it is swapped in (refit)")
+                   help="normalise the bonus with statistics set from each new tree's returns when it is swapped "
+                        "in (refit, the default) or with running statistics kept across trees (running)")
     p.add_argument("--demonstrations", type=Path, default=None, metavar="NPZ",
                    help="expert demonstrations (default: the bundled ones for the task)")
     p.add_argument("--session", default=None, metavar="NAME", help="session name (new: created; existing: resumed)")
@@ -88,8 +88,8 @@ def open_or_create_session(args: argparse.Namespace, prefix: str,
     name = args.session or f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     if Session.exists(name, args.sessions_dir):
         session = Session.open(name, args.sessions_dir)
-        # A setting added since the session was made takes its default, as on resume.
-        stored = {**TrainConfig().to_dict(), **session.config}
+        # A setting added since the session was made reads as it does on resume.
+        stored = TrainConfig.from_dict(session.config).to_dict()
         clash = {k: v for k, v in given.items() if k != "steps" and stored.get(k) != v}
         if clash:
             k = sorted(clash)[0]

@@ -134,13 +134,14 @@ class TrainConfig:
         The default stays ``"running"``: ``"refit"`` whitens every slot correctly but, in the
         10^6-step runs measured both ways (README), did not train better.
     :param bonus_statistics: how the bonus is normalised across trees (methods with a
-        symbolic bonus): ``"running"`` keeps the running statistics of its returns across
-        swaps, as every run before this setting existed did (so they hardly move once they
-        have counted 10^5 steps, and a new tree's bonus keeps whatever scale its returns have
-        relative to the earlier trees'); ``"refit"`` sets them, at every swap, from the new
-        tree's bonus on the agent's latest transitions
+        symbolic bonus): ``"refit"`` (the default) sets the statistics of its returns, at
+        every swap, from the new tree's bonus on the agent's latest transitions
         (:meth:`~iil_studio.agent.symbolic_reward.SymbolicRewardWrapper.estimate_statistics`),
-        so that ``beta`` weighs every version alike.
+        so that ``beta`` weighs every version alike; ``"running"`` keeps them across swaps,
+        as every run before this setting existed did, and as sessions that do not name the
+        setting read (once they have counted 10^5 steps they hardly move, so a new tree's
+        bonus keeps whatever scale its returns have against the earlier trees'). ``refit``
+        trained better in the 10^6-step runs measured both ways (README).
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -167,7 +168,7 @@ class TrainConfig:
     refit_seconds: float = 10.0
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
     explanation_statistics: Literal["running", "refit"] = "running"
-    bonus_statistics: Literal["running", "refit"] = "running"
+    bonus_statistics: Literal["running", "refit"] = "refit"
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -209,12 +210,14 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> TrainConfig:
-        """A config from :meth:`to_dict`'s output; unknown keys are refused."""
+        """A config from :meth:`to_dict`'s output; unknown keys are refused. A config
+        without ``bonus_statistics`` was written before the setting existed and ran with
+        ``"running"``, so it reads so (a resumed session trains as it began)."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise TrainingError(f"unknown training setting(s): {', '.join(unknown)}")
-        return cls(**data)
+        return cls(**{"bonus_statistics": "running", **data})
 
     def outcome_settings(self) -> dict[str, Any]:
         """:meth:`to_dict` less the settings this run's method never reads (PPO has no
