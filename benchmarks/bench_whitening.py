@@ -14,14 +14,13 @@ live slots, how many are squashed (whitened std < 0.5) or inflated (> 2), and th
 
 from __future__ import annotations
 
-import argparse
 import json
 import pickle
 import statistics
 from pathlib import Path
 
 import numpy as np
-from common import write_json
+from common import report_sessions
 
 from iil_studio.symbolic.explain import explain, explanation_size
 from iil_studio.training.loop import TrainConfig
@@ -60,19 +59,9 @@ def run_session(folder: Path, samples: int) -> dict:
             "min_std": min(spread) if spread else float("nan"), "per_slot_std": dict(zip(live, spread))}
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("sessions", nargs="+", type=Path)
-    ap.add_argument("--samples", type=int, default=20_480)
-    ap.add_argument("--json", type=Path, default=None)
-    args = ap.parse_args()
-    rows = [run_session(folder, args.samples) for folder in args.sessions]
-    for r in rows:
-        print(f"{r['session']} ({r['explanation_statistics']}, step {r['step']:,}, version {r['version']}): "
-              f"{r['live_slots']} live slots, {r['squashed']} squashed (std < {SQUASHED}), {r['inflated']} inflated "
-              f"(> {INFLATED}), whitened std median {r['median_std']:.2f}, lowest {r['min_std']:.2f}")
-    write_json(args.json, {"samples": args.samples, "sessions": rows})
-
+LINE = ("{session} ({explanation_statistics}, step {step:,}, version {version}): {live_slots} live slots, "
+        f"{{squashed}} squashed (std < {SQUASHED}), {{inflated}} inflated (> {INFLATED}), "
+        "whitened std median {median_std:.2f}, lowest {min_std:.2f}")
 
 if __name__ == "__main__":
-    main()
+    report_sessions(__doc__, run_session, LINE, samples=20_480)

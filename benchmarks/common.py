@@ -6,8 +6,10 @@ The scripts run as ``python benchmarks/NAME.py``, so this folder is on ``sys.pat
 
 from __future__ import annotations
 
+import argparse
 import json
 import socket
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -34,3 +36,23 @@ def write_json(path: Path | None, results: dict) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(results, indent=2))
     print(f"wrote {path}")
+
+
+def report_sessions(doc: str, run_session: Callable[[Path, int], dict], line: str, samples: int) -> None:
+    """The command line of the scripts that read finished sessions: ``SESSION [SESSION ...]
+    [--samples N] [--json PATH]``; one printed line per session, then the JSON.
+
+    :param doc: the script's docstring (its first paragraph is the help text).
+    :param run_session: the figures of one session folder, given ``--samples``.
+    :param line: the printed line, a ``str.format`` template over one session's figures.
+    :param samples: the default of ``--samples``.
+    """
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    ap.add_argument("sessions", nargs="+", type=Path)
+    ap.add_argument("--samples", type=int, default=samples)
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    rows = [run_session(folder, args.samples) for folder in args.sessions]
+    for r in rows:
+        print(line.format_map(r))
+    write_json(args.json, {"samples": args.samples, "sessions": rows})
