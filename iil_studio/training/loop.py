@@ -140,8 +140,8 @@ class TrainConfig:
         so that ``beta`` weighs every version alike; ``"running"`` keeps them across swaps,
         as every run before this setting existed did, and as sessions that do not name the
         setting read (once they have counted 10^5 steps they hardly move, so a new tree's
-        bonus keeps whatever scale its returns have against the earlier trees'). ``refit``
-        trained better in the 10^6-step runs measured both ways (README).
+        bonus keeps whatever scale its returns have against the earlier trees'). iIL-r with
+        ``refit`` ended higher in all three pairs of 10^6-step runs measured both ways (README).
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
