@@ -97,8 +97,9 @@ class TrainingError(RewardError):
     """A training run that cannot start or continue (bad config, missing data, bad session)."""
 
 
-#: Latest agent inputs that a new tree's explanation statistics are estimated from: ten
-#: epochs of the current policy, enough for a variance and quick to explain (milliseconds).
+#: Latest agent inputs that a new tree's explanation and bonus statistics are estimated
+#: from: ten epochs of the current policy, enough for a variance and quick to explain
+#: (milliseconds).
 EXPLANATION_SAMPLES = 10_240
 
 
@@ -637,27 +638,30 @@ class TrainingLoop:
         m = fit_metrics(evaluate(reward, self.dataset.X), self.dataset.cost)
         return {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement}
 
-    def _restart_explanation_statistics(self, reward: Reward) -> None:
+    def _latest_inputs(self) -> np.ndarray | None:
+        """The last :data:`EXPLANATION_SAMPLES` agent inputs (s, a), oldest first, as
+        float64 (the current policy's steps); ``None`` while the buffer is empty."""
+        if self.buffer is None or not len(self.buffer):
+            return None
+        obs, act = self.buffer.latest(EXPLANATION_SAMPLES)
+        return np.concatenate((obs, act), axis=1).astype(np.float64)
+
+    def _restart_explanation_statistics(self, reward: Reward, x: np.ndarray | None) -> None:
         """Whiten the explanation entries for ``reward``: statistics of its explanations on
-        the last :data:`EXPLANATION_SAMPLES` agent inputs (the current policy's states)."""
+        the latest agent inputs ``x``."""
         w = self.reward_wrappers[0]
         layout = w.explanation_layout
         assert layout is not None
         e = np.zeros((0, layout.explanation_size))
-        if self.buffer is not None and len(self.buffer):
-            obs, act = self.buffer.latest(EXPLANATION_SAMPLES)
-            x = np.concatenate((obs, act), axis=1).astype(np.float64)
+        if x is not None:
             # The evaluator never returns a non-finite value; the bound is the wrapper's clip.
             e = np.clip(explain(reward, x, w.depth), -w.value_bound, w.value_bound)
         restart_explanation_statistics(self.venv, layout, e)
 
-    def _estimate_bonus_statistics(self, reward: Reward) -> None:
-        """Normalise the bonus of ``reward`` by the statistics of its returns on the last
-        :data:`EXPLANATION_SAMPLES` agent transitions (the current policy's steps)."""
-        b = np.zeros(0)
-        if self.buffer is not None and len(self.buffer):
-            obs, act = self.buffer.latest(EXPLANATION_SAMPLES)
-            b = evaluate(reward, np.concatenate((obs, act), axis=1).astype(np.float64))
+    def _estimate_bonus_statistics(self, reward: Reward, x: np.ndarray | None) -> None:
+        """Normalise the bonus of ``reward`` by the statistics of its returns on the latest
+        agent inputs ``x``, in time order."""
+        b = np.zeros(0) if x is None else evaluate(reward, x)
         for w in self.reward_wrappers:
             w.estimate_statistics(b)
 
@@ -673,10 +677,14 @@ class TrainingLoop:
         for w in self.reward_wrappers:
             # Before the first tree the bonus was 0 and its statistics say so; start them over.
             w.set_reward(reward, version, reset_statistics=old is None)
-        if self.method.symbolic_bonus and self.config.bonus_statistics == "refit":
-            self._estimate_bonus_statistics(reward)
-        if self.method.explanations and self.config.explanation_statistics == "refit":
-            self._restart_explanation_statistics(reward)
+        refit_bonus = self.method.symbolic_bonus and self.config.bonus_statistics == "refit"
+        refit_explanations = self.method.explanations and self.config.explanation_statistics == "refit"
+        if refit_bonus or refit_explanations:
+            x = self._latest_inputs()
+            if refit_bonus:
+                self._estimate_bonus_statistics(reward, x)
+            if refit_explanations:
+                self._restart_explanation_statistics(reward, x)
         for r in self.recorders:
             r.reward_version = version
         self.version, self.reward, self.fit = version, reward, fit
