@@ -54,17 +54,18 @@ def run_session(folder: Path, samples: int) -> dict:
     bonus = float(np.median([r["augmented_return"] - r["task_return"] for r in tail])) if tail else float("nan")
     live = [r for r in rho.values() if r is not None]
     final = rho[versions[-1].version]
+    summary = (f"{'n/a' if final is None else f'{final:+.2f}'} for the final version, "
+               + (f"{min(live):+.2f} to {max(live):+.2f} over the versions (median {np.median(live):+.2f})"
+                  if live else "every version constant"))
     return {"session": folder.name, "folder": str(folder), "env": config.env, "method": config.method,
             "samples": int(x.shape[0]), "forward_velocity_mean": float(x[:, column].mean()),
-            "rho_final": final, "rho_final_text": "n/a" if final is None else f"{final:+.2f}",
-            "rho_median": float(np.median(live)) if live else None,
+            "rho_final": final, "rho_median": float(np.median(live)) if live else None,
             "rho_min": min(live) if live else None, "rho_max": max(live) if live else None,
-            "rho_per_version": rho, "episode_task_return": task, "episode_bonus": bonus,
+            "rho_summary": summary, "rho_per_version": rho, "episode_task_return": task, "episode_bonus": bonus,
             "bonus_share": abs(bonus) / (abs(task) + abs(bonus)) if tail and (task or bonus) else float("nan")}
 
 
-LINE = ("{session}: rank correlation of the tree with forward_velocity {rho_final_text} for the final version, "
-        "{rho_min:+.2f} to {rho_max:+.2f} over the versions (median {rho_median:+.2f}); last 10 % of epochs: "
+LINE = ("{session}: rank correlation of the tree with forward_velocity {rho_summary}; last 10 % of epochs: "
         "bonus {episode_bonus:+.1f} an episode against a task return of {episode_task_return:.1f} "
         "({bonus_share:.1%} of the total)")
 
