@@ -20,12 +20,11 @@ import math
 from pathlib import Path
 
 import numpy as np
-from common import report_sessions
+from common import latest_buffer_inputs, open_checkpointed_session, report_sessions
 
 from iil_studio.agent.symbolic_reward import RETURN_EPSILON, bonus_return_statistics
 from iil_studio.symbolic.evaluate import evaluate
 from iil_studio.training.loop import TrainConfig
-from iil_studio.training.session import Session
 
 #: The discount of the bonus's running return: the wrapper's default, which the loop keeps.
 GAMMA = 0.99
@@ -33,16 +32,13 @@ GAMMA = 0.99
 
 def run_session(folder: Path, samples: int) -> dict:
     """The bonus scale of every version and of the normaliser at the session's checkpoint."""
-    session = Session.open(folder.name, folder.parent)
-    if not session.has_checkpoint():
-        raise SystemExit(f"{folder}: no checkpoint to read")
+    session = open_checkpointed_session(folder)
     config = TrainConfig.from_dict(session.config)
     state = json.loads((session.checkpoint / "state.json").read_text())
     stats = state.get("bonus_statistics") or []
     if not stats:
         raise SystemExit(f"{folder}: method {config.method} trains without a symbolic bonus")
-    with np.load(session.checkpoint / "policy_buffer.npz") as buf:
-        x = np.concatenate((buf["obs"][-samples:], buf["act"][-samples:]), axis=1).astype(np.float64)
+    x = latest_buffer_inputs(session, samples)
     own = {}
     for v in session.reward_versions():
         _, var, _ = bonus_return_statistics(evaluate(v.reward, x), GAMMA)

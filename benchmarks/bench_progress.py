@@ -18,22 +18,19 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-from common import report_sessions
+from common import latest_buffer_inputs, open_checkpointed_session, report_sessions
 from scipy.stats import spearmanr
 
 from iil_studio.symbolic.evaluate import evaluate
 from iil_studio.tasks import task_inputs
 from iil_studio.training.loop import TrainConfig
-from iil_studio.training.session import Session
 
 PROGRESS_INPUT = "forward_velocity"
 
 
 def run_session(folder: Path, samples: int) -> dict:
     """Rank correlations of every version with the forward velocity, and the bonus's share."""
-    session = Session.open(folder.name, folder.parent)
-    if not session.has_checkpoint():
-        raise SystemExit(f"{folder}: no checkpoint to read")
+    session = open_checkpointed_session(folder)
     config = TrainConfig.from_dict(session.config)
     column = task_inputs(config.env).index(PROGRESS_INPUT)
     if column is None:
@@ -41,8 +38,7 @@ def run_session(folder: Path, samples: int) -> dict:
     versions = session.reward_versions()
     if not versions:
         raise SystemExit(f"{folder}: method {config.method} stored no reward version")
-    with np.load(session.checkpoint / "policy_buffer.npz") as buf:
-        x = np.concatenate((buf["obs"][-samples:], buf["act"][-samples:]), axis=1).astype(np.float64)
+    x = latest_buffer_inputs(session, samples)
     rho = {}
     for v in versions:
         b = evaluate(v.reward, x)

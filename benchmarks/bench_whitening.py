@@ -20,20 +20,17 @@ import statistics
 from pathlib import Path
 
 import numpy as np
-from common import report_sessions
+from common import latest_buffer_inputs, open_checkpointed_session, report_sessions
 
 from iil_studio.symbolic.explain import explain, explanation_size
 from iil_studio.training.loop import TrainConfig
-from iil_studio.training.session import Session
 
 SQUASHED, INFLATED = 0.5, 2.0
 
 
 def run_session(folder: Path, samples: int) -> dict:
     """The whitened spread of each live explanation slot at the session's checkpoint."""
-    session = Session.open(folder.name, folder.parent)
-    if not session.has_checkpoint():
-        raise SystemExit(f"{folder}: no checkpoint to read")
+    session = open_checkpointed_session(folder)
     ck = session.checkpoint
     state = json.loads((ck / "state.json").read_text())
     version = next((v for v in session.reward_versions() if v.version == state["version"]), None)
@@ -42,8 +39,7 @@ def run_session(folder: Path, samples: int) -> dict:
     with open(ck / "vecnormalize.pkl", "rb") as f:
         vecnormalize = pickle.load(f)  # a checkpoint our own loop wrote (VecNormalize.save)
     rms = vecnormalize.obs_rms
-    with np.load(ck / "policy_buffer.npz") as buf:
-        x = np.concatenate((buf["obs"][-samples:], buf["act"][-samples:]), axis=1).astype(np.float64)
+    x = latest_buffer_inputs(session, samples)
     e = explain(version.reward, x)
     p = explanation_size()
     newest = slice(rms.mean.shape[0] - p, rms.mean.shape[0])  # the window's last position, e_{t-1}

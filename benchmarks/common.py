@@ -14,6 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
+from iil_studio.training.session import Session
+
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that nothing listens on now."""
@@ -56,3 +58,18 @@ def report_sessions(doc: str, run_session: Callable[[Path, int], dict], line: st
     for r in rows:
         print(line.format_map(r))
     write_json(args.json, {"samples": args.samples, "sessions": rows})
+
+
+def open_checkpointed_session(folder: Path) -> Session:
+    """The training session in ``folder``; stops with a message if it has no checkpoint."""
+    session = Session.open(folder.name, folder.parent)
+    if not session.has_checkpoint():
+        raise SystemExit(f"{folder}: no checkpoint to read")
+    return session
+
+
+def latest_buffer_inputs(session: Session, samples: int) -> np.ndarray:
+    """The last ``samples`` agent inputs (s, a) of the checkpoint's policy buffer, oldest
+    first, as float64: the states the final policy visited."""
+    with np.load(session.checkpoint / "policy_buffer.npz") as buf:
+        return np.concatenate((buf["obs"][-samples:], buf["act"][-samples:]), axis=1).astype(np.float64)
