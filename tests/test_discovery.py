@@ -44,6 +44,26 @@ def test_seeded_runs_are_reproducible():
     assert as_tree(a.best) == as_tree(b.best)
 
 
+def test_search_leaves_torchs_global_random_stream_alone(tmp_path):
+    # The agent samples its actions from torch's global stream: a refit must not reset it.
+    import torch
+
+    ds = planted("sin(speed) + height")
+    torch.manual_seed(123)
+    expected = torch.rand(4)
+    torch.manual_seed(123)
+    res = discover(ds, small("hierarchical", max_iterations=2, seed=3))
+    res.discovery.save_state(tmp_path / "s.pt")
+    Discovery.load_state(tmp_path / "s.pt", ds)
+    assert torch.equal(torch.rand(4), expected)
+    # and the search's own stream still makes seeded searches start alike
+    torch.manual_seed(7)
+    again = discover(ds, small("hierarchical", max_iterations=2, seed=3))
+    assert [h["best_r"] for h in again.history] == [h["best_r"] for h in res.history]
+    assert all(torch.equal(a, b) for a, b in zip(res.discovery.lo.bank.state_dict().values(),
+                                                  again.discovery.lo.bank.state_dict().values()))
+
+
 def test_callback_stops_and_state_resumes(tmp_path):
     ds = planted("sin(speed) + n2(angle)")
     seen = []

@@ -170,6 +170,8 @@ class GeneratorBank(nn.Module):
     :param temperature: logits are divided by this before the squash (5.0).
     :param length_loc: position after which operators are softly discouraged (``None``: off).
     :param length_scale: width of that soft prior.
+    :param generator: the random stream of the initial weights; ``None`` draws from torch's
+        global one.
     """
 
     def __init__(
@@ -182,6 +184,7 @@ class GeneratorBank(nn.Module):
         temperature: float = 5.0,
         length_loc: float | None = 10.0,
         length_scale: float = 5.0,
+        generator: torch.Generator | None = None,
     ) -> None:
         super().__init__()
         self.lib = lib
@@ -197,7 +200,7 @@ class GeneratorBank(nn.Module):
         s = 1.0 / math.sqrt(H)
 
         def uniform(*shape: int) -> nn.Parameter:
-            return nn.Parameter(torch.empty(*shape).uniform_(-s, s))
+            return nn.Parameter(torch.empty(*shape).uniform_(-s, s, generator=generator))
 
         self.emb_parent = uniform(k, V + 1, E)
         self.emb_sibling = uniform(k, V + 1, E)

@@ -262,11 +262,11 @@ def decompose(tree: Tree, k: int, lo_max_length: int = LO_MAX_LENGTH) -> Hierarc
 class _Level:
     """One generator bank with its library, optimizer and the best trees each generator emitted."""
 
-    def __init__(self, lib: TokenLibrary, k: int, cfg: DiscoveryConfig) -> None:
+    def __init__(self, lib: TokenLibrary, k: int, cfg: DiscoveryConfig, generator: torch.Generator) -> None:
         self.lib = lib
         self.cfg = cfg
         self.bank = GeneratorBank(lib, k, cfg.hidden, tanh_constant=cfg.tanh_constant,
-                                  temperature=cfg.temperature, length_loc=cfg.length_loc)
+                                  temperature=cfg.temperature, length_loc=cfg.length_loc, generator=generator)
         self.pg = PolicyGradient(self.bank, cfg.update_rule, cfg.lr, cfg.entropy_weight, cfg.epsilon, cfg.baseline_decay)
         self.memory: list[dict[str, tuple[float, Tree]]] = [{} for _ in range(k)]
 
@@ -334,7 +334,9 @@ class Discovery:
         self.cfg = cfg = config or DiscoveryConfig()
         self.dataset = dataset
         self.rng = np.random.default_rng(cfg.seed)
-        torch.manual_seed(cfg.seed)
+        # The search's own stream for the generators' initial weights: reseeding torch's
+        # global one would reset the random stream the agent samples its actions from.
+        self.torch_rng = torch.Generator().manual_seed(cfg.seed)
         self._set_data(dataset)
         self.hof = HallOfFame(cfg.hall_of_fame_size)
         self.history: list[dict] = []
@@ -352,7 +354,7 @@ class Discovery:
                 lib = lib.with_tokens([t for t in warm.tokens if isinstance(t, Const)])
                 if len(warm) > lib.max_length:
                     lib = TokenLibrary(lib.tokens, len(warm), lib.min_length)
-            self.flat = _Level(lib, 1, cfg)
+            self.flat = _Level(lib, 1, cfg, self.torch_rng)
             if warm is not None:
                 self._warm(self.flat, [warm])
                 self.best: Reward = warm
@@ -373,8 +375,8 @@ class Discovery:
             if warm_h is not None:
                 hi_lib = hi_lib.with_tokens([t for t in warm_h.hi.tokens if isinstance(t, Const)])
                 lo_lib = lo_lib.with_tokens([t for lo in warm_h.lo for t in lo.tokens if isinstance(t, Const)])
-            self.hi = _Level(hi_lib, 1, cfg)
-            self.lo = _Level(lo_lib, k, cfg)
+            self.hi = _Level(hi_lib, 1, cfg, self.torch_rng)
+            self.lo = _Level(lo_lib, k, cfg, self.torch_rng)
             lo_best = [row[0] for row in self.lo.sample(1, self.rng)[1]]
             hi_best = self.hi.sample(1, self.rng)[1][0][0]
             if warm_h is not None:
@@ -707,7 +709,7 @@ class Discovery:
             "hall_of_fame": [(e.key, e.r, e.iteration) for e in self.hof.entries()],
             "history": self.history,
             "rng": self.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
+            "torch_rng": self.torch_rng.get_state(),
             "levels": {
                 name: {
                     "tokens": [token_text(t) for t in lvl.lib.tokens],
@@ -743,7 +745,7 @@ class Discovery:
             saved = state["levels"][name]
             tokens = tuple(token_from_text(t) for t in saved["tokens"])
             # The saved library may hold warm-start constants: rebuild the level on it.
-            lvl = _Level(TokenLibrary(tokens, saved["max_length"], lvl.lib.min_length), lvl.bank.k, cfg)
+            lvl = _Level(TokenLibrary(tokens, saved["max_length"], lvl.lib.min_length), lvl.bank.k, cfg, self.torch_rng)
             setattr(self, name, lvl)
             lvl.bank.load_state_dict(saved["bank"])
             lvl.pg.load_state_dict(saved["pg"])
@@ -757,7 +759,7 @@ class Discovery:
             self.hof.add(reward_from_key(key), r, it)
         self.history = list(state["history"])
         self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
+        self.torch_rng.set_state(state["torch_rng"])
         return self
 
 
