@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from iil_studio.discovery import CostDataset, DiscoveryConfig, discover
 from iil_studio.discovery.search import Discovery, DiscoveryError, decompose
@@ -46,8 +47,6 @@ def test_seeded_runs_are_reproducible():
 
 def test_search_leaves_torchs_global_random_stream_alone(tmp_path):
     # The agent samples its actions from torch's global stream: a refit must not reset it.
-    import torch
-
     ds = planted("sin(speed) + height")
     torch.manual_seed(123)
     expected = torch.rand(4)
