@@ -116,11 +116,37 @@ def test_decompose_flat_into_hierarchical():
     assert h.lo[0] == Tree.from_prefix("add s0 mul 0.5 s1")
 
 
+@pytest.mark.parametrize("mode", ["flat", "hierarchical"])
+def test_trees_read_only_the_first_n_inputs(mode, tmp_path):
+    # The cost hangs on the last input (an action, say), which the restricted trees may not read.
+    ds = planted("sin(speed) + 2 * torque")
+
+    def leaves(search: Discovery) -> set[int]:
+        trees = [as_tree(e.reward) for e in search.hof.entries()] + [as_tree(search.best)]
+        return set().union(*(t.variables() for t in trees))
+
+    free = discover(ds, small(mode, max_iterations=5, seed=1))
+    assert 3 in leaves(free.discovery)  # the control: left free, the search reads it
+    res = discover(ds, small(mode, max_iterations=5, seed=1, n_inputs=3))
+    assert leaves(res.discovery) and max(leaves(res.discovery)) < 3
+    res.discovery.save_state(tmp_path / "s.pt")
+    more = discover(ds, small(mode, max_iterations=3, seed=1, n_inputs=3), resume=tmp_path / "s.pt")
+    assert max(leaves(more.discovery)) < 3
+    # A person's tree may read the other inputs: it joins the libraries as a warm start.
+    person = parse("sin(speed) + 2 * torque", ds.inputs)
+    warm = Discovery(ds, small(mode, n_inputs=3, warm_start_steps=20), warm_start=person)
+    assert as_tree(warm.best) == person and warm.best_r > 0.99
+
+
 def test_bad_config():
     with pytest.raises(DiscoveryError, match="unknown operator"):
         DiscoveryConfig(operators=("add", "frobnicate"))
     with pytest.raises(DiscoveryError, match="mode"):
         DiscoveryConfig(mode="deep")
+    with pytest.raises(DiscoveryError, match="n_inputs must be a positive integer or None, got 0"):
+        DiscoveryConfig(n_inputs=0)
+    with pytest.raises(DiscoveryError, match="n_inputs is 9, but the data has 4 inputs"):
+        Discovery(planted("speed"), small("flat", n_inputs=9))
 
 
 def test_constant_refinement_fits_a_smooth_constant():

@@ -16,6 +16,7 @@ from iil_studio.rollouts import Rollout, RolloutError, load_rollout
 from iil_studio.symbolic.errors import RewardError as RewardErrorLike
 from iil_studio.symbolic.explain import explain
 from iil_studio.symbolic.text import parse
+from iil_studio.symbolic.tree import as_tree
 from iil_studio.tasks import task_inputs
 from iil_studio.training import (
     CommandFailed,
@@ -137,6 +138,18 @@ def test_each_new_tree_sets_the_normalisation_of_its_bonus(trained):
     assert TrainConfig.from_dict(legacy).bonus_statistics == "running"
     assert TrainConfig().bonus_statistics == "refit"
     assert TrainConfig.from_dict(TrainConfig().to_dict()).bonus_statistics == "refit"
+
+
+def test_state_only_trees_never_read_the_action(tmp_path):
+    cfg = fast_config(method="iil-r", steps=768, refit_every=1, reward_inputs="state")
+    session = Session.create("state-only", cfg.to_dict(), tmp_path)
+    TrainingLoop(cfg, session).run()
+    versions = session.reward_versions()
+    n_obs = 4  # InvertedPendulum: 4 observation entries, then the action s4
+    assert len(versions) >= 2
+    leaves = [as_tree(v.reward).variables() for v in versions]
+    assert any(leaves) and all(max(v, default=-1) < n_obs for v in leaves)
+    assert TrainConfig.from_dict(session.config).reward_inputs == "state"
 
 
 def test_running_bonus_statistics_carry_over_a_swap():
@@ -373,6 +386,10 @@ def test_config_errors_name_the_problem():
         TrainConfig(env=PENDULUM, explanation_statistics="fresh")
     with pytest.raises(TrainingError, match="bonus_statistics must be 'running' or 'refit', got 'reset'"):
         TrainConfig(env=PENDULUM, bonus_statistics="reset")
+    with pytest.raises(TrainingError, match="reward_inputs must be 'state-action' or 'state', got 'action'"):
+        TrainConfig(env=PENDULUM, reward_inputs="action")
+    with pytest.raises(TrainingError, match="method ppo-gp fits its tree with gplearn"):
+        TrainConfig(env=PENDULUM, method="ppo-gp", reward_inputs="state")
 
 
 def test_session_folder_errors(tmp_path):
@@ -539,6 +556,7 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert TrainConfig(env=PENDULUM, method="iil-r", beta=0.05).outcome_settings() != iil_r.outcome_settings()
     assert "explanation_statistics" not in iil_r.outcome_settings() and "explanation_statistics" in iil_e.outcome_settings()
     assert "bonus_statistics" not in ppo.outcome_settings() and "bonus_statistics" in iil_r.outcome_settings()
+    assert "reward_inputs" not in ppo.outcome_settings() and "reward_inputs" in iil_r.outcome_settings()
     assert (TrainConfig(env=PENDULUM, method="iil-r", bonus_statistics="running").outcome_settings()
             != iil_r.outcome_settings())
     assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="refit").outcome_settings()

@@ -104,6 +104,11 @@ class DiscoveryConfig:
         the best short trees (:mod:`iil_studio.discovery.neighbourhood`; 0: off, and no
         enumeration either).
     :param enumerate_length: every tree up to this many tokens is scored at the start.
+    :param n_inputs: the generators' input leaves are ``s0 … s{n_inputs-1}`` only (``None``:
+        every input of the data). Where the data's inputs are ``(s, a)``, the observation's
+        length gives trees of the state alone, which pay nothing for the action itself. A
+        warm-start tree may still read the other inputs (a person's edit): its leaves join
+        the libraries, as its constants do.
     """
 
     mode: Literal["hierarchical", "flat"] = "hierarchical"
@@ -137,6 +142,7 @@ class DiscoveryConfig:
     length_loc: float | None = 10.0
     neighbourhood: int = 2000
     enumerate_length: int = 3
+    n_inputs: int | None = None
 
     def __post_init__(self) -> None:
         self.operators = tuple(self.operators)
@@ -160,6 +166,9 @@ class DiscoveryConfig:
             raise DiscoveryError(f"enumerate_length must be between 0 and 4, got {self.enumerate_length}")
         if self.budget_seconds <= 0:
             raise DiscoveryError(f"budget_seconds must be positive, got {self.budget_seconds}")
+        if self.n_inputs is not None and (isinstance(self.n_inputs, bool) or not isinstance(self.n_inputs, int)
+                                          or self.n_inputs < 1):
+            raise DiscoveryError(f"n_inputs must be a positive integer or None, got {self.n_inputs!r}")
 
     def as_dict(self) -> dict:
         """JSON-able form."""
@@ -347,11 +356,14 @@ class Discovery:
             bad = sorted(j for j in as_tree(warm_start).variables() if j >= q)
             if bad:
                 raise DiscoveryError(f"warm-start tree uses input s{bad[0]}, but the data has {q} inputs")
+        if cfg.n_inputs is not None and cfg.n_inputs > q:
+            raise DiscoveryError(f"n_inputs is {cfg.n_inputs}, but the data has {q} inputs")
+        q = self.n_leaves = q if cfg.n_inputs is None else cfg.n_inputs
         if cfg.mode == "flat":
             warm = as_tree(warm_start) if warm_start is not None else None
             lib = TokenLibrary.build(q, cfg.operators, cfg.constants, 0, cfg.max_length, cfg.min_length)
             if warm is not None:
-                lib = lib.with_tokens([t for t in warm.tokens if isinstance(t, Const)])
+                lib = lib.with_tokens([t for t in warm.tokens if isinstance(t, Const | Var)])
                 if len(warm) > lib.max_length:
                     lib = TokenLibrary(lib.tokens, len(warm), lib.min_length)
             self.flat = _Level(lib, 1, cfg, self.torch_rng)
@@ -373,8 +385,8 @@ class Discovery:
             lo_ops = [o for o in cfg.operators if not OPERATORS[o].is_logic]
             lo_lib = TokenLibrary.build(q, lo_ops, cfg.constants, 0, cfg.lo_max_length, 1, logic=False)
             if warm_h is not None:
-                hi_lib = hi_lib.with_tokens([t for t in warm_h.hi.tokens if isinstance(t, Const)])
-                lo_lib = lo_lib.with_tokens([t for lo in warm_h.lo for t in lo.tokens if isinstance(t, Const)])
+                hi_lib = hi_lib.with_tokens([t for t in warm_h.hi.tokens if isinstance(t, Const | Var)])
+                lo_lib = lo_lib.with_tokens([t for lo in warm_h.lo for t in lo.tokens if isinstance(t, Const | Var)])
             self.hi = _Level(hi_lib, 1, cfg, self.torch_rng)
             self.lo = _Level(lo_lib, k, cfg, self.torch_rng)
             lo_best = [row[0] for row in self.lo.sample(1, self.rng)[1]]
@@ -572,7 +584,7 @@ class Discovery:
         ns = self.neighbourhood
         if ns is None:
             lib = (self.flat.lib if cfg.mode == "flat" else
-                   TokenLibrary.build(self.dataset.q, cfg.operators, cfg.constants, 0, cfg.max_length, cfg.min_length))
+                   TokenLibrary.build(self.n_leaves, cfg.operators, cfg.constants, 0, cfg.max_length, cfg.min_length))
             n = self.fit_data.n
             idx = np.sort(self.rng.permutation(n)[:NEIGHBOURHOOD_SAMPLES])
             ns = self.neighbourhood = NeighbourhoodSearch(lib, self.fit_data.X[idx], self.cost[idx],

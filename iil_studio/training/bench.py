@@ -192,6 +192,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--bonus-statistics", choices=("running", "refit"), default=d.bonus_statistics,
                    help="methods with a bonus: its normalisation kept running across trees (running) or set from "
                         f"each new tree's returns (refit); default {d.bonus_statistics}")
+    p.add_argument("--reward-inputs", choices=("state-action", "state"), default=d.reward_inputs,
+                   help="iIL methods: the trees read every entry of (s, a) or the state's only; "
+                        f"default {d.reward_inputs}")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 
@@ -217,7 +220,7 @@ def run(args: argparse.Namespace) -> int:
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            normalize_reward=args.normalize_reward, snapshot_every=0,
                            explanation_statistics=args.explanation_statistics,
-                           bonus_statistics=args.bonus_statistics,
+                           bonus_statistics=args.bonus_statistics, reward_inputs=args.reward_inputs,
                            checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"

@@ -143,6 +143,11 @@ class TrainConfig:
         setting read (once they have counted 10^5 steps they hardly move, so a new tree's
         bonus keeps whatever scale its returns have against the earlier trees'). iIL-r with
         ``refit`` ended higher in all three pairs of 10^6-step runs measured both ways (README).
+    :param reward_inputs: what the discovered trees may read: ``"state-action"`` (the
+        default, the paper's: every entry of ``(s, a)``) or ``"state"`` (the observation's
+        entries only, so the bonus pays nothing for the action itself; the discriminator
+        still sees ``(s, a)``). Methods whose tree comes from the search only; see the
+        README's bench section for what it changed on the sparse Walker2d.
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -170,6 +175,7 @@ class TrainConfig:
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
     explanation_statistics: Literal["running", "refit"] = "running"
     bonus_statistics: Literal["running", "refit"] = "refit"
+    reward_inputs: Literal["state-action", "state"] = "state-action"
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -201,6 +207,11 @@ class TrainConfig:
                                 f"got {self.explanation_statistics!r}")
         if self.bonus_statistics not in ("running", "refit"):
             raise TrainingError(f"bonus_statistics must be 'running' or 'refit', got {self.bonus_statistics!r}")
+        if self.reward_inputs not in ("state-action", "state"):
+            raise TrainingError(f"reward_inputs must be 'state-action' or 'state', got {self.reward_inputs!r}")
+        if self.reward_inputs == "state" and METHODS[self.method].tree_source == "genetic_programming":
+            raise TrainingError(f"method {self.method} fits its tree with gplearn, which reads every input; "
+                                "reward_inputs='state' applies to the iIL methods only")
         if METHODS[self.method].tree_source is not None or METHODS[self.method].gail_reward:
             if self.warmup_steps < 1:
                 raise TrainingError(f"method {self.method} needs warmup_steps >= 1 to fill the policy buffer")
@@ -235,7 +246,7 @@ class TrainConfig:
         if not m.explanations:
             unused.add("explanation_statistics")
         if not m.needs_tree:
-            unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode"}
+            unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode", "reward_inputs"}
         if not self.uses_expert:
             unused |= {"warmup_steps", "discriminator_rounds", "refit_rounds", "dataset_size", "buffer_size",
                        "demonstrations"}
@@ -756,7 +767,10 @@ class TrainingLoop:
             return figures
         self._set_stage("discovery", "fitting the reward tree to the expert cost" if first
                         else f"fine-tuning the generators from version {self.version}", 0.0)
-        dcfg = DiscoveryConfig(mode=cfg.discovery_mode, budget_seconds=budget, seed=cfg.seed + self.version)
+        # The inputs are (s, a) with the observation first, so its length marks the state's leaves.
+        n_inputs = self.buffer.obs_dim if cfg.reward_inputs == "state" else None
+        dcfg = DiscoveryConfig(mode=cfg.discovery_mode, budget_seconds=budget, seed=cfg.seed + self.version,
+                               n_inputs=n_inputs)
 
         def progress(p: Progress) -> bool:
             self._emit(StageChanged("discovery", self.step, f"iteration {p.iteration}, best R {p.best_r:.4f}",
