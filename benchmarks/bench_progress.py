@@ -11,6 +11,13 @@ says whether the tree pays for moving forward on the states the final policy vis
 (as the bench's final return), the median episode bonus ``beta * sum(b / sigma)``
 (augmented minus task return) against the median task return says how much of what the
 agent is paid the bonus is.
+
+A share of the return can hide a bonus that steers the policy: the policy gradient compares
+actions in the same state, and a tree that reads the action pays for it on the very step.
+So the final version is also put on the reward's per-step scale, ``u = beta * clip(b /
+sigma)`` with the ``sigma`` of the last epoch, and the script reports the spread of ``u``
+and of its *action part* ``u(s, a) - u(s, a')``, ``a'`` the action of another, random
+transition of the same buffer, beside the mean task reward per step.
 """
 
 from __future__ import annotations
@@ -21,8 +28,9 @@ import numpy as np
 from common import latest_buffer_inputs, open_checkpointed_session, report_sessions
 from scipy.stats import spearmanr
 
+from iil_studio.agent.symbolic_reward import DEFAULT_CLIP
 from iil_studio.symbolic.evaluate import evaluate
-from iil_studio.tasks import task_inputs
+from iil_studio.tasks import get_task, task_inputs
 from iil_studio.training.loop import TrainConfig
 
 PROGRESS_INPUT = "forward_velocity"
@@ -48,6 +56,10 @@ def run_session(folder: Path, samples: int) -> dict:
     tail = rows[-max(1, len(rows) // 10):] if rows else []
     task = float(np.median([r["task_return"] for r in tail])) if tail else float("nan")
     bonus = float(np.median([r["augmented_return"] - r["task_return"] for r in tail])) if tail else float("nan")
+    step = per_step_bonus(x, versions[-1].reward, len(get_task(config.env).obs_names), config.beta,
+                          rows[-1].get("bonus_std") if rows else None)
+    lengths = [r["episode_length"] for r in tail if r.get("episode_length")]
+    task_per_step = task / float(np.median(lengths)) if lengths else float("nan")
     live = [r for r in rho.values() if r is not None]
     final = rho[versions[-1].version]
     summary = (f"{'n/a' if final is None else f'{final:+.2f}'} for the final version, "
@@ -58,12 +70,32 @@ def run_session(folder: Path, samples: int) -> dict:
             "rho_final": final, "rho_median": float(np.median(live)) if live else None,
             "rho_min": min(live) if live else None, "rho_max": max(live) if live else None,
             "rho_summary": summary, "rho_per_version": rho, "episode_task_return": task, "episode_bonus": bonus,
-            "bonus_share": abs(bonus) / (abs(task) + abs(bonus)) if tail and (task or bonus) else float("nan")}
+            "bonus_share": abs(bonus) / (abs(task) + abs(bonus)) if tail and (task or bonus) else float("nan"),
+            "task_reward_per_step": task_per_step, **step}
+
+
+def per_step_bonus(x: np.ndarray, reward, n_obs: int, beta: float, sigma: float | None) -> dict:
+    """Spread of the final tree's per-step bonus ``beta * clip(b / sigma)`` on the inputs ``x``
+    and of its action part (each row's action swapped for another row's); NaN without ``sigma``."""
+    if not sigma or not np.isfinite(sigma):
+        nan = float("nan")
+        return {"bonus_step_std": nan, "bonus_step_action_std": nan, "sigma": nan}
+    swapped = x.copy()
+    swapped[:, n_obs:] = x[np.random.default_rng(0).permutation(len(x)), n_obs:]
+
+    def u(inputs: np.ndarray) -> np.ndarray:
+        return beta * np.clip(evaluate(reward, inputs) / sigma, -DEFAULT_CLIP, DEFAULT_CLIP)
+
+    per_step = u(x)
+    return {"bonus_step_std": float(per_step.std()), "bonus_step_action_std": float((per_step - u(swapped)).std()),
+            "sigma": float(sigma)}
 
 
 LINE = ("{session}: rank correlation of the tree with forward_velocity {rho_summary}; last 10 % of epochs: "
         "bonus {episode_bonus:+.1f} an episode against a task return of {episode_task_return:.1f} "
-        "({bonus_share:.1%} of the total)")
+        "({bonus_share:.1%} of the total); per step, the final version's bonus has a standard deviation of "
+        "{bonus_step_std:.4f}, and swapping the action for another moves it by {bonus_step_action_std:.4f} "
+        "(standard deviation), against a mean task reward of {task_reward_per_step:.2f} a step")
 
 if __name__ == "__main__":
     report_sessions(__doc__, run_session, LINE, samples=20_480)

@@ -293,6 +293,10 @@ def test_estimated_statistics_set_the_scale_of_the_next_bonus():
     assert env.bonus_std == pytest.approx(np.sqrt(var + 1e-8))
     env.estimate_statistics(np.zeros(0))
     assert env.get_statistics() == [ret, 0.0, 1.0, 1e-4]
+    # A tree that paid 0 on every recent step: sigma would be 1e-4 for thousands of steps.
+    env.estimate_statistics(np.ones(3))
+    env.estimate_statistics(np.zeros(5000))
+    assert env.get_statistics() == [ret, 0.0, 1.0, 1e-4]
     with pytest.raises(RewardError, match="gamma must lie in"):
         bonus_return_statistics(bonus, 1.5)
     with pytest.raises(RewardError, match="at least one value"):

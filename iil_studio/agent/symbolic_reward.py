@@ -350,15 +350,18 @@ class SymbolicRewardWrapper(gym.Wrapper):
         """Set the normaliser's mean, variance and count from the discounted running returns
         of ``bonus`` (:func:`bonus_return_statistics`), the current tree's raw values on the
         agent's recent steps in time order, so that a new tree's ``b / sigma`` starts at its
-        own scale; the running return of the episode in progress is kept. With no values the
-        statistics start over (:meth:`reset_statistics`)."""
+        own scale; the running return of the episode in progress is kept. With no values, or
+        returns of no spread at all (a tree that is 0 on every one of those steps), the
+        statistics start over (:meth:`reset_statistics`): a variance of 0 counted over
+        thousands of steps would divide the first bonus the tree pays anywhere else by
+        ``sqrt(epsilon) = 1e-4``, up to the clip, for as many steps."""
         ret = float(self._stats[_RET])
         b = np.asarray(bonus, dtype=np.float64).reshape(-1)
-        if b.size == 0:
-            self.reset_statistics()
-        else:
-            mean, var, count = bonus_return_statistics(b, self.gamma, value_bound=self.value_bound)
+        mean, var, count = bonus_return_statistics(b, self.gamma, value_bound=self.value_bound) if b.size else (0, 0, 0)
+        if var > 0.0:
             self._stats[_MEAN:] = (mean, var, count)
+        else:
+            self.reset_statistics()
         self._stats[_RET] = ret
 
     @property
