@@ -17,13 +17,16 @@ actions in the same state, and a tree that reads the action pays for it on the v
 So the final version is also put on the reward's per-step scale, ``u = beta * clip(b /
 sigma)`` with the ``sigma`` of the last epoch, and the script reports the spread of ``u``
 and of its *action part* ``u(s, a) - u(s, a')``, ``a'`` the action of another, random
-transition of the same buffer, beside the mean task reward per step.
+transition of the same buffer, beside the mean task reward per step and, where the task
+has one, the action part of its own control cost ``w * |a|^2`` under the same swap (the
+only term of a MuJoCo locomotion reward that the action pays on the very step).
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 from common import latest_buffer_inputs, open_checkpointed_session, report_sessions
 from scipy.stats import spearmanr
@@ -56,8 +59,12 @@ def run_session(folder: Path, samples: int) -> dict:
     tail = rows[-max(1, len(rows) // 10):] if rows else []
     task = float(np.median([r["task_return"] for r in tail])) if tail else float("nan")
     bonus = float(np.median([r["augmented_return"] - r["task_return"] for r in tail])) if tail else float("nan")
-    step = per_step_bonus(x, versions[-1].reward, len(get_task(config.env).obs_names), config.beta,
-                          rows[-1].get("bonus_std") if rows else None)
+    spec = get_task(config.env)
+    base = gym.make(spec.base_env)
+    ctrl_cost_weight = getattr(base.unwrapped, "_ctrl_cost_weight", None)
+    base.close()
+    step = per_step_bonus(x, versions[-1].reward, len(spec.obs_names), config.beta,
+                          rows[-1].get("bonus_std") if rows else None, ctrl_cost_weight)
     lengths = [r["episode_length"] for r in tail if r.get("episode_length")]
     task_per_step = task / float(np.median(lengths)) if lengths else float("nan")
     live = [r for r in rho.values() if r is not None]
@@ -74,28 +81,33 @@ def run_session(folder: Path, samples: int) -> dict:
             "task_reward_per_step": task_per_step, **step}
 
 
-def per_step_bonus(x: np.ndarray, reward, n_obs: int, beta: float, sigma: float | None) -> dict:
+def per_step_bonus(x: np.ndarray, reward, n_obs: int, beta: float, sigma: float | None,
+                   ctrl_cost_weight: float | None) -> dict:
     """Spread of the final tree's per-step bonus ``beta * clip(b / sigma)`` on the inputs ``x``
-    and of its action part (each row's action swapped for another row's); NaN without ``sigma``."""
-    if not sigma or not np.isfinite(sigma):
-        nan = float("nan")
-        return {"bonus_step_std": nan, "bonus_step_action_std": nan, "sigma": nan}
+    and of its action part (each row's action swapped for another row's), and the action part
+    of the control cost ``ctrl_cost_weight * |a|^2`` under the same swap; NaN where unknown."""
+    nan = float("nan")
     swapped = x.copy()
     swapped[:, n_obs:] = x[np.random.default_rng(0).permutation(len(x)), n_obs:]
+    ctrl = (float((ctrl_cost_weight * ((x[:, n_obs:] ** 2).sum(1) - (swapped[:, n_obs:] ** 2).sum(1))).std())
+            if ctrl_cost_weight is not None else nan)
+    if not sigma or not np.isfinite(sigma):
+        return {"bonus_step_std": nan, "bonus_step_action_std": nan, "sigma": nan, "ctrl_cost_action_std": ctrl}
 
     def u(inputs: np.ndarray) -> np.ndarray:
         return beta * np.clip(evaluate(reward, inputs) / sigma, -DEFAULT_CLIP, DEFAULT_CLIP)
 
     per_step = u(x)
     return {"bonus_step_std": float(per_step.std()), "bonus_step_action_std": float((per_step - u(swapped)).std()),
-            "sigma": float(sigma)}
+            "sigma": float(sigma), "ctrl_cost_action_std": ctrl}
 
 
 LINE = ("{session}: rank correlation of the tree with forward_velocity {rho_summary}; last 10 % of epochs: "
         "bonus {episode_bonus:+.1f} an episode against a task return of {episode_task_return:.1f} "
         "({bonus_share:.1%} of the total); per step, the final version's bonus has a standard deviation of "
         "{bonus_step_std:.4f}, and swapping the action for another moves it by {bonus_step_action_std:.4f} "
-        "(standard deviation), against a mean task reward of {task_reward_per_step:.2f} a step")
+        "(standard deviation; the control cost by {ctrl_cost_action_std:.4f}), against a mean task reward of "
+        "{task_reward_per_step:.2f} a step")
 
 if __name__ == "__main__":
     report_sessions(__doc__, run_session, LINE, samples=20_480)
