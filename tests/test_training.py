@@ -17,7 +17,7 @@ from iil_studio.symbolic.errors import RewardError as RewardErrorLike
 from iil_studio.symbolic.explain import explain
 from iil_studio.symbolic.text import parse
 from iil_studio.symbolic.tree import as_tree
-from iil_studio.tasks import task_inputs
+from iil_studio.tasks import get_task, task_inputs
 from iil_studio.training import (
     CommandFailed,
     Finished,
@@ -145,7 +145,7 @@ def test_state_only_trees_never_read_the_action(tmp_path):
     session = Session.create("state-only", cfg.to_dict(), tmp_path)
     TrainingLoop(cfg, session).run()
     versions = session.reward_versions()
-    n_obs = 4  # InvertedPendulum: 4 observation entries, then the action s4
+    n_obs = len(get_task(PENDULUM).obs_names)  # the inputs are (s, a): the action comes after
     assert len(versions) >= 2
     leaves = [as_tree(v.reward).variables() for v in versions]
     assert any(leaves) and all(max(v, default=-1) < n_obs for v in leaves)
