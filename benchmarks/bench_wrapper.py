@@ -1,10 +1,14 @@
 """Cost of the symbolic reward in the environment loop: steps/s of the bare task against
 SymbolicRewardWrapper with the bonus, and with the bonus plus explanations, in one run.
 
-    python benchmarks/bench_wrapper.py [--steps 5000] [--repeats 5] [--json out.json]
+    python benchmarks/bench_wrapper.py [--steps 2000] [--repeats 31] [--json out.json]
 
-The tree is a random 30-40 token tree over all operators; the environments are timed
-interleaved and the best of ``--repeats`` is kept, since the machine is shared. A fourth
+The tree is a random 30-40 token tree over all operators. The environments are timed in
+rounds: each round times one block of ``--steps`` random steps of every variant, in a fresh
+random order, and the slowdown reported is the median over rounds of each variant's time
+against the bare task's time in the same round, with its quartiles. The rounds are paired
+because on a shared machine the speed drifts by more than the effect between blocks a
+second apart; the best steps/s of each variant over all rounds is kept too. A fourth
 environment, "floor", is a wrapper that enters compiled code once per step with the same
 arguments and writes the same ``info`` keys but does no work: what any wrapper built this
 way pays, against which the bonus and explanations can be read.
@@ -52,10 +56,29 @@ class FloorWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+def time_variants(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int = 0) -> dict:
+    """Rounds of one timed block per variant, in random order; see the module docstring.
+
+    :return: ``steps_per_s`` (best of the rounds), ``slowdown`` (median over rounds of
+        ``time / bare time - 1``) and ``slowdown_quartiles`` (25th and 75th percentiles).
+    """
+    rng = np.random.default_rng(seed)
+    names = list(envs)
+    rates = {name: [] for name in names}
+    for _ in range(repeats):
+        for i in rng.permutation(len(names)):
+            rates[names[i]].append(steps_per_second(envs[names[i]], steps))
+    bare = np.asarray(rates["bare"])
+    ratio = {name: bare / np.asarray(r) - 1.0 for name, r in rates.items()}
+    return {"steps_per_s": {k: float(max(v)) for k, v in rates.items()},
+            "slowdown": {k: float(np.median(v)) for k, v in ratio.items()},
+            "slowdown_quartiles": {k: [float(q) for q in np.percentile(v, [25, 75])] for k, v in ratio.items()}}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--steps", type=int, default=5000)
-    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=2000)
+    ap.add_argument("--repeats", type=int, default=31)
     ap.add_argument("--envs", default="InvertedPendulum-v5,Hopper-v5,HalfCheetah-v5,Walker2d-v5,Ant-v5")
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
@@ -70,14 +93,12 @@ def main() -> None:
         }
         for env in envs.values():
             steps_per_second(env, 500)  # warm-up: numba cache load, MuJoCo buffers
-        best = dict.fromkeys(envs, 0.0)
-        for _ in range(args.repeats):
-            for name, env in envs.items():
-                best[name] = max(best[name], steps_per_second(env, args.steps))
-        out[env_id] = {"tree_tokens": len(tree), "steps_per_s": best,
-                       "slowdown": {k: best["bare"] / v - 1 for k, v in best.items()}}
-        print(f"{env_id} (tree of {len(tree)} tokens): " + ", ".join(
-            f"{k} {v:,.0f} steps/s ({100 * (best['bare'] / v - 1):+.1f}% time per step)" for k, v in best.items()))
+        res = time_variants(envs, args.steps, args.repeats)
+        out[env_id] = {"tree_tokens": len(tree), "steps": args.steps, "rounds": args.repeats, **res}
+        print(f"{env_id} (tree of {len(tree)} tokens; median over {args.repeats} rounds, quartiles): " + ", ".join(
+            f"{k} {res['steps_per_s'][k]:,.0f} steps/s ({100 * res['slowdown'][k]:+.1f}% "
+            f"[{100 * res['slowdown_quartiles'][k][0]:+.1f}, {100 * res['slowdown_quartiles'][k][1]:+.1f}])"
+            for k in envs))
     write_json(args.json, out)
 
 

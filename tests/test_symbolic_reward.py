@@ -262,6 +262,39 @@ def test_every_dtype_and_layout_of_obs_and_act_gives_the_same_reward():
         np.testing.assert_array_equal(obs_b, obs_a)
 
 
+class _ResetLayoutEnv(_StridedEnv):
+    """Resets to each of :meth:`_StridedEnv.observation`'s layouts in turn, then to one of
+    the wrong size."""
+
+    resets = 0
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        gym.Env.reset(self, seed=seed)
+        self.t, k = 0, type(self).resets
+        type(self).resets += 1
+        return (self.observation(k) if k < 4 else np.zeros(4)), {}
+
+
+def test_reset_stores_the_first_observation_whatever_its_layout():
+    # The reset is one compiled call too (direct for the space's dtype, numba's dispatch
+    # otherwise): the first step's bonus must read s_0, the window must start empty, and an
+    # observation of the wrong size must be refused before anything is written.
+    _ResetLayoutEnv.resets = 0
+    env = SymbolicRewardWrapper(_ResetLayoutEnv(), parse("s0 * 10 + s1 + s2 * 0.5 + s3"), explanations=True, window=2)
+    for k in range(4):
+        obs, _ = env.reset()
+        first = _StridedEnv.observation(k)
+        np.testing.assert_array_equal(obs[:3], first)
+        assert obs.shape == env.observation_space.shape and not obs[3:].any()
+        _, _, _, _, info = env.step(np.array([0.5, 0.0], dtype=np.float32))
+        assert info["symbolic_bonus"] == pytest.approx(first[0] * 10 + first[1] + first[2] * 0.5 + 0.5, rel=1e-6)
+        assert env.explanation_window()[0].sum() == 0 and env.explanation_window()[1].any()
+    stats = env.get_statistics()
+    with pytest.raises(ValueError, match="observation does not match"):
+        env.reset()
+    assert env.get_statistics() == stats
+
+
 def test_bonus_return_statistics_match_the_wrappers_running_statistics():
     # HalfCheetah never terminates, so 400 random steps are one stream of returns, as the
     # estimate assumes; from fresh statistics the live update pools the same returns.

@@ -54,6 +54,7 @@ the statistics, and so is every explanation value. The final reward is checked a
 input row, evaluates the tree, stores ``s_{t+1}`` for the next step, updates the bonus
 statistics and computes the final reward; with explanations it also stores ``e_t`` and fills
 the new observation (a new array, since callers may keep the observations they are given).
+A reset is one compiled call too (:func:`_reset`), since episodes can be a few steps long.
 Without a tree the same call runs the constant tree 0. The fixed cost of entering compiled
 code from Python right after a MuJoCo step, on cold caches, is most of the wrapper's cost and
 does not grow with the tree, so the wrapper keeps all its state in two arrays (every array
@@ -258,7 +259,6 @@ class SymbolicRewardWrapper(gym.Wrapper):
             )
         q = self._obs_dim + act_space.shape[0]
         self._window = window
-        self._zero_window = np.zeros(window * size, dtype=obs_space.dtype)
         # Allocated by numpy, filled by the compiled step: cheaper than an array made and
         # boxed inside compiled code.
         self._out_size = self._obs_dim + window * size
@@ -272,6 +272,8 @@ class SymbolicRewardWrapper(gym.Wrapper):
                  types.float64, types.boolean)
         self._direct_step = _direct(_step, *typed)
         self._direct_explained = _direct(_step_explained, *typed, _array(self._out_dtype))
+        self._direct_reset = _direct(_reset, typed[0], typed[1], typed[3])
+        self._direct_reset_explained = _direct(_reset_explained, typed[0], typed[1], typed[3], _array(self._out_dtype))
         s0 = self._s0 = q + window * size
         self._meta = np.zeros(_HEADER, dtype=np.int64)
         self._meta[[_Q, _NOBS, _W, _P, _HEAD, _S0]] = (q, self._obs_dim, window, size, window - 1, s0)
@@ -381,15 +383,16 @@ class SymbolicRewardWrapper(gym.Wrapper):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         """Reset the task; the running return restarts and the window is all zeros."""
         obs, info = self.env.reset(seed=seed, options=options)
-        f = self._f
-        f[: self._obs_dim] = obs
-        f[self._s0 + _RET] = 0.0
         info["reward_version"] = self.version
+        # One compiled call, as in :meth:`step`: short episodes (a random InvertedPendulum
+        # falls within about 6 steps) make the reset part of the per-step cost.
+        typed = type(obs) is np.ndarray and obs.dtype is self._obs_dtype and obs.ndim == 1
         if not self.explanations:
+            (self._direct_reset if typed else _reset)(self._meta, self._f, obs)
             return obs, info
-        self._ring.fill(0.0)
-        self._meta[_HEAD] = self._window - 1
-        return np.concatenate((obs, self._zero_window), dtype=self._zero_window.dtype), info
+        out = np.empty(self._out_size, dtype=self._out_dtype)
+        (self._direct_reset_explained if typed else _reset_explained)(self._meta, self._f, obs, out)
+        return out, info
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the task and add ``beta * b(s_t, a_t) / sigma`` to its reward.
@@ -493,6 +496,28 @@ def _step_explained(meta, f, act, obs, task_reward, done, out):
         src = q + ((head + 1 + i) % window) * size
         out[n + i * size : n + (i + 1) * size] = f[src : src + size]
     return res
+
+
+@njit(cache=True, error_model="numpy")
+def _reset(meta, f, obs):
+    """Store ``s_0`` as the next step's input and restart the running return."""
+    n = obs.shape[0]
+    if n != meta[_NOBS]:
+        raise ValueError("observation does not match the wrapper's observation space")
+    for i in range(n):
+        f[i] = obs[i]
+    f[meta[_S0] + _RET] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def _reset_explained(meta, f, obs, out):
+    """:func:`_reset`, then an all-zero window and ``concat(s_0, zeros)`` into ``out``."""
+    _reset(meta, f, obs)
+    n, q, window = obs.shape[0], meta[_Q], meta[_W]
+    meta[_HEAD] = window - 1
+    f[q : q + window * meta[_P]] = 0.0
+    out[:n] = obs
+    out[n:] = 0.0
 
 
 def bonus_return_statistics(bonus: np.ndarray, gamma: float, *,
