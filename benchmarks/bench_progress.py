@@ -10,7 +10,9 @@ says whether the tree pays for moving forward on the states the final policy vis
 (+1: a monotone function of it). From ``metrics.jsonl``, over the last 10 % of epochs
 (as the bench's final return), the median episode bonus ``beta * sum(b / sigma)``
 (augmented minus task return) against the median task return says how much of what the
-agent is paid the bonus is.
+agent is paid the bonus is; for a run with ``normalize_reward`` both are put in the units the
+agent was paid in, the task reward divided by the normaliser's return std at the checkpoint
+(``task_reward_scale``).
 
 A share of the return can hide a bonus that steers the policy: the policy gradient compares
 actions in the same state, and a tree that reads the action pays for it on the very step.
@@ -24,6 +26,8 @@ only term of a MuJoCo locomotion reward that the action pays on the very step).
 
 from __future__ import annotations
 
+import json
+import math
 from pathlib import Path
 
 import gymnasium as gym
@@ -57,14 +61,19 @@ def run_session(folder: Path, samples: int) -> dict:
         rho[v.version] = float(spearmanr(b, x[:, column]).statistic) if np.ptp(b) > 0 else None
     rows = [r for r in session.metrics() if r.get("task_return") is not None and r.get("augmented_return") is not None]
     tail = rows[-max(1, len(rows) // 10):] if rows else []
-    task = float(np.median([r["task_return"] for r in tail])) if tail else float("nan")
-    bonus = float(np.median([r["augmented_return"] - r["task_return"] for r in tail])) if tail else float("nan")
+    # With --normalize-reward the agent is paid the task reward divided by the running std
+    # of its returns, and the augmented return is in those units: compare in them.
+    scale = task_reward_scale(session, config)
+    task = float(np.median([r["task_return"] * scale for r in tail])) if tail else float("nan")
+    bonus = (float(np.median([r["augmented_return"] - r["task_return"] * scale for r in tail]))
+             if tail else float("nan"))
     spec = get_task(config.env)
     base = gym.make(spec.base_env)
     ctrl_cost_weight = getattr(base.unwrapped, "_ctrl_cost_weight", None)
     base.close()
     step = per_step_bonus(x, versions[-1].reward, len(spec.obs_names), config.beta,
                           rows[-1].get("bonus_std") if rows else None, ctrl_cost_weight)
+    step["ctrl_cost_action_std"] *= scale  # the control cost is part of the task reward
     lengths = [r["episode_length"] for r in tail if r.get("episode_length")]
     task_per_step = task / float(np.median(lengths)) if lengths else float("nan")
     live = [r for r in rho.values() if r is not None]
@@ -78,7 +87,19 @@ def run_session(folder: Path, samples: int) -> dict:
             "rho_min": min(live) if live else None, "rho_max": max(live) if live else None,
             "rho_summary": summary, "rho_per_version": rho, "episode_task_return": task, "episode_bonus": bonus,
             "bonus_share": abs(bonus) / (abs(task) + abs(bonus)) if tail and (task or bonus) else float("nan"),
-            "task_reward_per_step": task_per_step, **step}
+            "task_reward_per_step": task_per_step, "task_reward_scale": scale, **step}
+
+
+def task_reward_scale(session, config: TrainConfig) -> float:
+    """What the agent's task reward was multiplied by at the checkpoint: 1, or with
+    ``normalize_reward`` ``1 / sqrt(var + 1e-8)`` of the normaliser's return statistics."""
+    if not config.normalize_reward:
+        return 1.0
+    state = json.loads((session.checkpoint / "state.json").read_text())
+    stats = state.get("reward_statistics") or []
+    if not stats:
+        raise SystemExit(f"{session.folder}: normalize_reward is set but the checkpoint has no reward statistics")
+    return 1.0 / math.sqrt(float(stats[0][1]) + 1e-8)
 
 
 def per_step_bonus(x: np.ndarray, reward, n_obs: int, beta: float, sigma: float | None,
