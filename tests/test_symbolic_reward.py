@@ -270,8 +270,8 @@ class _ResetLayoutEnv(_StridedEnv):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         gym.Env.reset(self, seed=seed)
-        self.t, k = 0, type(self).resets
-        type(self).resets += 1
+        self.t, k = 0, self.resets
+        self.resets += 1
         return (self.observation(k) if k < 4 else np.zeros(4)), {}
 
 
@@ -279,7 +279,6 @@ def test_reset_stores_the_first_observation_whatever_its_layout():
     # The reset is one compiled call too (direct for the space's dtype, numba's dispatch
     # otherwise): the first step's bonus must read s_0, the window must start empty, and an
     # observation of the wrong size must be refused before anything is written.
-    _ResetLayoutEnv.resets = 0
     env = SymbolicRewardWrapper(_ResetLayoutEnv(), parse("s0 * 10 + s1 + s2 * 0.5 + s3"), explanations=True, window=2)
     for k in range(4):
         obs, _ = env.reset()
