@@ -272,8 +272,9 @@ class SymbolicRewardWrapper(gym.Wrapper):
                  types.float64, types.boolean)
         self._direct_step = _direct(_step, *typed)
         self._direct_explained = _direct(_step_explained, *typed, _array(self._out_dtype))
-        self._direct_reset = _direct(_reset, typed[0], typed[1], typed[3])
-        self._direct_reset_explained = _direct(_reset_explained, typed[0], typed[1], typed[3], _array(self._out_dtype))
+        meta_t, f_t, _, obs_t = typed[:4]
+        self._direct_reset = _direct(_reset, meta_t, f_t, obs_t)
+        self._direct_reset_explained = _direct(_reset_explained, meta_t, f_t, obs_t, _array(self._out_dtype))
         s0 = self._s0 = q + window * size
         self._meta = np.zeros(_HEADER, dtype=np.int64)
         self._meta[[_Q, _NOBS, _W, _P, _HEAD, _S0]] = (q, self._obs_dim, window, size, window - 1, s0)
