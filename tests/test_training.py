@@ -607,6 +607,42 @@ def test_bench_gives_no_ratio_when_ppo_never_improved():
     assert "no ratio" in table and "× PPO's" not in table
 
 
+def test_bench_measures_against_an_earlier_grids_ppo():
+    from iil_studio.cli import UserError
+    from iil_studio.training.bench import PPO_REFERENCE, _table, summarise
+
+    def run(method, values, env="E"):
+        rows = [{"step": 1000 * (i + 1), "task_return": v} for i, v in enumerate(values)]
+        return {"env": env, "method": method, "seed": 0, "metrics": rows, "seconds": 1.0,
+                "final_return": values[-1], "disagreement": None}
+
+    iil = run("iil-re", [0.0, 2.0, 4.0, 6.0, 8.0, 10.0])
+    summary = summarise([iil], ppo_reference=(4.0, 12_000))["E"]
+    # The 3-epoch mean of iil-re first reaches 4 at its fourth epoch: a third of PPO's 12,000.
+    assert summary["iil-re"]["mean_curve_steps_to_ppo_final"] == 4000
+    assert summary[PPO_REFERENCE]["final_mean"] == 4.0
+    table = _table({"E": summary})
+    assert "ppo (reference) | 4.0 (given) | 12,000 (given)" in table
+    assert "4,000 (0.33 × PPO's)" in table
+    # A grid with its own PPO, or of several tasks, cannot take one reference.
+    with pytest.raises(UserError, match="without ppo runs"):
+        summarise([iil, run("ppo", [1.0, 2.0, 3.0])], ppo_reference=(4.0, 12_000))
+    with pytest.raises(UserError, match="one task"):
+        summarise([iil, run("iil-re", [1.0], env="F")], ppo_reference=(4.0, 12_000))
+    with pytest.raises(UserError, match="positive step count"):
+        summarise([iil], ppo_reference=(4.0, 0.0))
+
+
+def test_bench_refuses_a_ppo_reference_before_running_anything(tmp_path, capsys):
+    from iil_studio.cli import main
+
+    out = tmp_path / "grid"
+    assert main(["bench", "--envs", PENDULUM, "--methods", "ppo,iil-r", "--ppo-reference", "5", "1000",
+                 "--out", str(out)]) == 2
+    assert "without ppo runs" in capsys.readouterr().err
+    assert not out.exists()
+
+
 def test_sparse_hopper_trains_with_the_shipped_demonstrations(tmp_path):
     cfg = TrainConfig(env="iil_studio/HopperSparse-v0", method="iil-r", steps=1024, refit_every=2, **FAST)
     loop = TrainingLoop(cfg, Session.create("hopper", cfg.to_dict(), tmp_path))

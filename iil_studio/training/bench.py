@@ -19,7 +19,10 @@ A finished run's session is reused when the grid is run again, and an unfinished
 from its last checkpoint (every 50 epochs), so an interrupted grid continues where it
 stopped; the epochs it had logged past that checkpoint are set aside, not counted twice.
 Two bench processes with disjoint methods or seeds can
-share one ``OUT`` (a last run over all of them writes the joint table). A session made with
+share one ``OUT`` (a last run over all of them writes the joint table). A grid without
+``ppo`` runs can measure against an earlier grid's PPO with ``--ppo-reference FINAL STEPS``
+(its mean final return, and the step its seed-mean curve reached it: ``bench.json``'s
+``summary``); the table shows that reference as its own row. A session made with
 other settings is refused rather than passed off as this grid's; settings a method never
 reads (PPO's ``beta``, for one) are not compared, so one PPO run serves grids at every ``--beta``.
 """
@@ -86,14 +89,46 @@ def mean_curve(runs: list[dict[str, Any]]) -> list[dict[str, float]]:
     return [{"step": float(a), "task_return": float(b)} for a, b in zip(curves[0][0][:n], mean)]
 
 
-def summarise(runs: list[dict[str, Any]]) -> dict[str, dict[str, dict[str, Any]]]:
-    """Per task and method: final return mean/std, steps to ppo's final return, disagreement."""
+#: The summary key of a PPO taken from an earlier grid (``--ppo-reference``).
+PPO_REFERENCE = "ppo (reference)"
+
+
+def _check_reference(reference: tuple[float, float], envs: list[str], methods: list[str]) -> tuple[float, float]:
+    from iil_studio.cli import UserError
+
+    if len(set(envs)) != 1 or "ppo" in methods:
+        raise UserError("--ppo-reference is for a grid of one task without ppo runs "
+                        f"(this one has tasks {sorted(set(envs))} and methods {sorted(set(methods))})")
+    final, steps = (float(v) for v in reference)
+    if not (math.isfinite(final) and math.isfinite(steps) and steps > 0):
+        raise UserError(f"--ppo-reference needs a finite return and a positive step count, got {final:g} {steps:g}")
+    return final, steps
+
+
+def summarise(runs: list[dict[str, Any]],
+              ppo_reference: tuple[float, float] | None = None) -> dict[str, dict[str, dict[str, Any]]]:
+    """Per task and method: final return mean/std, steps to ppo's final return, disagreement.
+
+    :param runs: the grid's runs.
+    :param ppo_reference: for a grid of one task without ``ppo`` runs, an earlier grid's PPO
+        mean final return and the step its seed-mean curve first reached it; the reach
+        columns then measure against that return and the ratios against that step.
+    """
+    envs = sorted({r["env"] for r in runs})
+    if ppo_reference is not None:
+        final, steps = _check_reference(ppo_reference, envs, [r["method"] for r in runs])
     out: dict[str, dict[str, dict[str, Any]]] = {}
-    for env in sorted({r["env"] for r in runs}):
+    for env in envs:
         of_env = [r for r in runs if r["env"] == env]
         ppo = [r["final_return"] for r in of_env if r["method"] == "ppo"]
         target = float(np.mean(ppo)) if ppo else math.nan
         out[env] = {}
+        if ppo_reference is not None:
+            target = final
+            out[env][PPO_REFERENCE] = {
+                "mean_curve_steps_to_ppo_final": steps, "final_mean": final, "final_std": None, "seeds": 0,
+                "steps_to_ppo_final": None, "reached_in": 0, "disagreement": None, "wall_seconds": 0.0,
+                "starts_at_final": False}
         for method in dict.fromkeys(r["method"] for r in of_env):
             rs = [r for r in of_env if r["method"] == method]
             finals = np.array([r["final_return"] for r in rs])
@@ -122,9 +157,14 @@ def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
              "steps to PPO's final return (per seed) | disagreement | seeds |",
              "|---|---|---|---|---|---|---|"]
     for env, methods in summary.items():
-        ppo_reach = methods.get("ppo", {}).get("mean_curve_steps_to_ppo_final")
-        flat = methods.get("ppo", {}).get("starts_at_final", False)
+        ppo = methods.get("ppo", methods.get(PPO_REFERENCE, {}))
+        ppo_reach = ppo.get("mean_curve_steps_to_ppo_final")
+        flat = ppo.get("starts_at_final", False)
         for method, s in methods.items():
+            if method == PPO_REFERENCE:
+                lines.append(f"| {env} | {method} | {s['final_mean']:.1f} (given) | {ppo_reach:,.0f} (given) | — | — "
+                             "| — |")
+                continue
             reach = "—" if s["steps_to_ppo_final"] is None else f"{s['steps_to_ppo_final']:,.0f} ({s['reached_in']}/{s['seeds']})"
             mean_reach = s.get("mean_curve_steps_to_ppo_final")
             curve = "never" if mean_reach is None else f"{mean_reach:,.0f}"
@@ -195,6 +235,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reward-inputs", choices=("state-action", "state"), default=d.reward_inputs,
                    help="iIL methods: the trees read every entry of (s, a) or the state's only; "
                         f"default {d.reward_inputs}")
+    p.add_argument("--ppo-reference", type=float, nargs=2, metavar=("FINAL", "STEPS"),
+                   help="for a one-task grid without ppo: an earlier grid's PPO mean final return and the step its "
+                        "seed-mean curve reached it (its bench.json summary), to measure the reach columns against")
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 
@@ -216,6 +259,8 @@ def run(args: argparse.Namespace) -> int:
         from iil_studio.cli import UserError
 
         raise UserError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    if args.ppo_reference is not None:
+        _check_reference(args.ppo_reference, envs, methods)
     configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            normalize_reward=args.normalize_reward, snapshot_every=0,
@@ -270,7 +315,7 @@ def run(args: argparse.Namespace) -> int:
                      "disagreement": last_fit[-1]["disagreement"] if last_fit else None,
                      "session": str(session.folder)})
         console.print(f"    final return {runs[-1]['final_return']:.1f} in {seconds:.0f} s")
-    summary = summarise(runs)
+    summary = summarise(runs, args.ppo_reference)
     (args.out / "table.md").write_text(_table(summary))
     for env in envs:
         _plot(runs, env, args.out / f"curves-{env.split('/')[-1]}.png")
