@@ -30,7 +30,7 @@ from iil_studio.symbolic.tree import random_tree
 from iil_studio.tasks import task_inputs
 
 
-@njit(cache=True)
+@njit(cache=True, _nrt=False)  # as the wrapper's compiled step
 def _noop(meta, f, act, obs, task_reward, done):
     return task_reward, 0.0, 0, False
 

@@ -188,6 +188,24 @@ def test_explanation_window_holds_the_previous_explanations_newest_last():
     assert not obs[4:].any() and not env.explanation_window().any()
 
 
+def test_kept_observations_with_explanations_are_never_overwritten():
+    # Observations are rows of blocks allocated ahead: a caller that keeps them (a
+    # trajectory buffer) must see each as it was given, across several blocks and resets.
+    env = SymbolicRewardWrapper(gym.make(ENV), parse("pole_angle * 3 + cart_force", INPUTS), explanations=True)
+    env.action_space.seed(0)
+    obs, _ = env.reset(seed=0)
+    kept = [(obs, obs.copy())]
+    for _ in range(300):
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        kept.append((obs, obs.copy()))
+        if terminated or truncated:
+            obs, _ = env.reset()
+            kept.append((obs, obs.copy()))
+    for given, copy in kept:
+        np.testing.assert_array_equal(given, copy)
+    assert len({id(given) for given, _ in kept}) == len(kept)
+
+
 def test_explanation_follows_a_swap_and_padding_is_cleared():
     big = parse("add(sub(s0, s1), mul(s2, s3))")  # 7 nodes, all at depth <= 2
     env = SymbolicRewardWrapper(gym.make(ENV), big, explanations=True, window=2)

@@ -53,13 +53,17 @@ the statistics, and so is every explanation value. The final reward is checked a
 **Cost.** Per step, one compiled call (:func:`_step`) stores ``a_t`` beside ``s_t`` in the
 input row, evaluates the tree, stores ``s_{t+1}`` for the next step, updates the bonus
 statistics and computes the final reward; with explanations it also stores ``e_t`` and fills
-the new observation (a new array, since callers may keep the observations they are given).
+the new observation (a row never handed out before, since callers may keep the observations
+they are given).
 A reset is one compiled call too (:func:`_reset`), since episodes can be a few steps long.
 Without a tree the same call runs the constant tree 0. The fixed cost of entering compiled
 code from Python right after a MuJoCo step, on cold caches, is most of the wrapper's cost and
 does not grow with the tree, so the wrapper keeps all its state in two arrays (every array
 argument costs an unboxing) and calls the specialisation for its spaces' dtypes directly,
-past numba's type dispatch; the README gives the measured figures per task.
+past numba's type dispatch. The compiled step and reset allocate nothing and are compiled
+without numba's reference-counted runtime (``_nrt=False``): with it, every array argument is
+wrapped in a freshly allocated ``MemInfo`` on entry and freed on exit, which made a call with
+five arrays twice as slow. The README gives the measured figures per task.
 :func:`steps_per_second` measures it.
 """
 
@@ -67,6 +71,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -144,6 +149,8 @@ _HEADER = 14
 # constants and node values.
 _RET, _MEAN, _VAR, _COUNT, _BETA, _GAMMA, _CLIP, _BOUND, _NORMALIZE, _TRAINING, _TASK = range(11)
 _STATE = 11
+#: Observations allocated at once with explanations (see ``SymbolicRewardWrapper.step``).
+_ROWS = 64
 
 
 def _direct(kernel: Any, *arg_types: types.Type) -> Any:
@@ -260,9 +267,12 @@ class SymbolicRewardWrapper(gym.Wrapper):
         q = self._obs_dim + act_space.shape[0]
         self._window = window
         # Allocated by numpy, filled by the compiled step: cheaper than an array made and
-        # boxed inside compiled code.
+        # boxed inside compiled code. A step's observation is the next row of a block of
+        # fresh rows: taking a row costs a third of allocating an array, and no row is
+        # handed out twice, so callers may keep the observations they are given.
         self._out_size = self._obs_dim + window * size
         self._out_dtype = obs_space.dtype
+        self._rows: Iterator[np.ndarray] = iter(())
         # The compiled steps for the spaces' dtypes (what a VecEnv passes), called directly;
         # anything else (other dtypes, lists, 2-D arrays) goes through numba's dispatch.
         self._act_dtype, self._obs_dtype = np.dtype(act_space.dtype), np.dtype(obs_space.dtype)
@@ -391,9 +401,16 @@ class SymbolicRewardWrapper(gym.Wrapper):
         if not self.explanations:
             (self._direct_reset if typed else _reset)(self._meta, self._f, obs)
             return obs, info
-        out = np.empty(self._out_size, dtype=self._out_dtype)
+        out = next(self._rows, None)
+        if out is None:
+            out = self._new_rows()
         (self._direct_reset_explained if typed else _reset_explained)(self._meta, self._f, obs, out)
         return out, info
+
+    def _new_rows(self) -> np.ndarray:
+        # A block of observations that have never been handed out; returns its first row.
+        self._rows = iter(np.empty((_ROWS, self._out_size), dtype=self._out_dtype))
+        return next(self._rows)
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the task and add ``beta * b(s_t, a_t) / sigma`` to its reward.
@@ -411,7 +428,9 @@ class SymbolicRewardWrapper(gym.Wrapper):
         typed = (type(obs) is np.ndarray and act.dtype is self._act_dtype and obs.dtype is self._obs_dtype
                  and obs.ndim == 1)
         if self.explanations:
-            out = np.empty(self._out_size, dtype=self._out_dtype)
+            out = next(self._rows, None)
+            if out is None:
+                out = self._new_rows()
             reward, b, nonfinite, guarded = (self._direct_explained if typed else _step_explained)(
                 self._meta, self._f, act, obs, task_reward, terminated or truncated, out)
             obs = out
@@ -430,7 +449,10 @@ class SymbolicRewardWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
-@njit(cache=True, error_model="numpy")
+# Without NRT (see "Cost" in the module docstring): these four functions must not allocate,
+# so arrays are copied by index loops (a slice assignment from an array may allocate a
+# temporary in case source and destination overlap).
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _step(meta, f, act, obs, task_reward, done):
     """One step of the wrapper's arithmetic on its two state arrays (layout above):
     store ``a_t`` beside ``s_t``, evaluate ``b``, store ``s_{t+1}``, update the statistics
@@ -475,7 +497,7 @@ def _step(meta, f, act, obs, task_reward, done):
     return reward, b, int(f[vo + nt]), guarded
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _step_explained(meta, f, act, obs, task_reward, done, out):
     """:func:`_step`, then the explanation ``e_t = clip(values[idx])`` (zero-padded) into
     the ring's next row and ``concat(obs, window)`` into ``out``, the window in time order
@@ -492,14 +514,17 @@ def _step_explained(meta, f, act, obs, task_reward, done, out):
     f[row : row + size] = 0.0
     for j in range(meta[_NI]):
         f[row + j] = min(max(f[vo + meta[io + j]], -bound), bound)
-    out[:n] = obs
+    for i in range(n):
+        out[i] = obs[i]
     for i in range(window):
         src = q + ((head + 1 + i) % window) * size
-        out[n + i * size : n + (i + 1) * size] = f[src : src + size]
+        dst = n + i * size
+        for j in range(size):
+            out[dst + j] = f[src + j]
     return res
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _reset(meta, f, obs):
     """Store ``s_0`` as the next step's input and restart the running return."""
     n = obs.shape[0]
@@ -510,14 +535,15 @@ def _reset(meta, f, obs):
     f[meta[_S0] + _RET] = 0.0
 
 
-@njit(cache=True, error_model="numpy")
+@njit(cache=True, error_model="numpy", _nrt=False)
 def _reset_explained(meta, f, obs, out):
     """:func:`_reset`, then an all-zero window and ``concat(s_0, zeros)`` into ``out``."""
     _reset(meta, f, obs)
     n, q, window = obs.shape[0], meta[_Q], meta[_W]
     meta[_HEAD] = window - 1
     f[q : q + window * meta[_P]] = 0.0
-    out[:n] = obs
+    for i in range(n):
+        out[i] = obs[i]
     out[n:] = 0.0
 
 
