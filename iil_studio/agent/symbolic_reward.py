@@ -63,7 +63,7 @@ argument costs an unboxing) and calls the specialisation for its spaces' dtypes 
 past numba's type dispatch. The compiled step and reset allocate nothing and are compiled
 without numba's reference-counted runtime (``_nrt=False``): with it, every array argument is
 wrapped in a freshly allocated ``MemInfo`` on entry and freed on exit, which made a call with
-five arrays twice as slow. The README gives the measured figures per task.
+five arrays more than twice as slow. The README gives the measured figures per task.
 :func:`steps_per_second` measures it.
 """
 
@@ -401,16 +401,18 @@ class SymbolicRewardWrapper(gym.Wrapper):
         if not self.explanations:
             (self._direct_reset if typed else _reset)(self._meta, self._f, obs)
             return obs, info
-        out = next(self._rows, None)
-        if out is None:
-            out = self._new_rows()
+        out = self._next_row()
         (self._direct_reset_explained if typed else _reset_explained)(self._meta, self._f, obs, out)
         return out, info
 
-    def _new_rows(self) -> np.ndarray:
-        # A block of observations that have never been handed out; returns its first row.
-        self._rows = iter(np.empty((_ROWS, self._out_size), dtype=self._out_dtype))
-        return next(self._rows)
+    def _next_row(self) -> np.ndarray:
+        # The next observation never handed out before, from a new block when this one is
+        # used up.
+        out = next(self._rows, None)
+        if out is None:
+            self._rows = iter(np.empty((_ROWS, self._out_size), dtype=self._out_dtype))
+            out = next(self._rows)
+        return out
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the task and add ``beta * b(s_t, a_t) / sigma`` to its reward.
@@ -428,9 +430,11 @@ class SymbolicRewardWrapper(gym.Wrapper):
         typed = (type(obs) is np.ndarray and act.dtype is self._act_dtype and obs.dtype is self._obs_dtype
                  and obs.ndim == 1)
         if self.explanations:
+            # :meth:`_next_row` inlined but for the refill: the call would cost as much as
+            # taking the row.
             out = next(self._rows, None)
             if out is None:
-                out = self._new_rows()
+                out = self._next_row()
             reward, b, nonfinite, guarded = (self._direct_explained if typed else _step_explained)(
                 self._meta, self._f, act, obs, task_reward, terminated or truncated, out)
             obs = out
