@@ -12,11 +12,18 @@ second apart; the best steps/s of each variant over all rounds is kept too. A fo
 environment, "floor", is a wrapper that enters compiled code once per step with the same
 arguments and writes the same ``info`` keys but does no work: what any wrapper built this
 way pays, against which the bonus and explanations can be read.
+
+``--against OLD/iil_studio/agent/symbolic_reward.py`` adds the wrapper of another checkout
+(loaded from that file) as two more variants in the same rounds, so that a change to the
+wrapper is measured against the code before it in one process, where drift between runs
+cannot tell them apart.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+import sys
 from pathlib import Path
 
 import gymnasium as gym
@@ -75,13 +82,27 @@ def time_variants(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int 
             "slowdown_quartiles": {k: [float(q) for q in np.percentile(v, [25, 75])] for k, v in ratio.items()}}
 
 
+def load_wrapper(path: Path) -> type:
+    """``SymbolicRewardWrapper`` of the module at ``path`` (another checkout's copy)."""
+    spec = importlib.util.spec_from_file_location("against_symbolic_reward", path)
+    if spec is None or spec.loader is None:
+        raise SystemExit(f"{path}: not a Python module")
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # numba's cache and dataclasses look the module up by name
+    spec.loader.exec_module(module)
+    return module.SymbolicRewardWrapper
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=31)
     ap.add_argument("--envs", default="InvertedPendulum-v5,Hopper-v5,HalfCheetah-v5,Walker2d-v5,Ant-v5")
     ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--against", type=Path, default=None,
+                    help="symbolic_reward.py of another checkout, timed as the variants '… (against)'")
     args = ap.parse_args()
+    against = load_wrapper(args.against) if args.against else None
     out = {}
     for env_id in args.envs.split(","):
         tree = random_tree(np.random.default_rng(3), task_inputs(env_id).size, max_length=40, min_length=30)
@@ -91,6 +112,9 @@ def main() -> None:
             "bonus": SymbolicRewardWrapper(gym.make(env_id), tree),
             "bonus+explanations": SymbolicRewardWrapper(gym.make(env_id), tree, explanations=True),
         }
+        if against is not None:
+            envs["bonus (against)"] = against(gym.make(env_id), tree)
+            envs["bonus+explanations (against)"] = against(gym.make(env_id), tree, explanations=True)
         for env in envs.values():
             steps_per_second(env, 500)  # warm-up: numba cache load, MuJoCo buffers
         res = time_variants(envs, args.steps, args.repeats)

@@ -63,7 +63,9 @@ argument costs an unboxing) and calls the specialisation for its spaces' dtypes 
 past numba's type dispatch. The compiled step and reset allocate nothing and are compiled
 without numba's reference-counted runtime (``_nrt=False``): with it, every array argument is
 wrapped in a freshly allocated ``MemInfo`` on entry and freed on exit, which made a call with
-five arrays more than twice as slow. The README gives the measured figures per task.
+five arrays more than twice as slow. Copies in compiled code loop over views indexed from 0,
+so that LLVM can vectorise them (see :func:`_step_explained`). The README gives the measured
+figures per task.
 :func:`steps_per_second` measures it.
 """
 
@@ -85,6 +87,8 @@ from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.evaluate import compile_step, step_kernel
 from iil_studio.symbolic.explain import explanation_indices, explanation_size
 from iil_studio.symbolic.tree import Const, Reward, Tree
+
+_ndarray = np.ndarray  # a module global: one lookup fewer per step than ``np.ndarray``
 
 __all__ = [
     "DEFAULT_BETA",
@@ -397,11 +401,13 @@ class SymbolicRewardWrapper(gym.Wrapper):
         info["reward_version"] = self.version
         # One compiled call, as in :meth:`step`: short episodes (a random InvertedPendulum
         # falls within about 6 steps) make the reset part of the per-step cost.
-        typed = type(obs) is np.ndarray and obs.dtype is self._obs_dtype and obs.ndim == 1
+        typed = type(obs) is _ndarray and obs.dtype is self._obs_dtype and obs.ndim == 1
         if not self.explanations:
             (self._direct_reset if typed else _reset)(self._meta, self._f, obs)
             return obs, info
-        out = self._next_row()
+        out = next(self._rows, None)  # :meth:`_next_row` inlined, as in :meth:`step`
+        if out is None:
+            out = self._next_row()
         (self._direct_reset_explained if typed else _reset_explained)(self._meta, self._f, obs, out)
         return out, info
 
@@ -422,24 +428,28 @@ class SymbolicRewardWrapper(gym.Wrapper):
         ``reward_guarded`` (the final reward was non-finite and replaced by 0).
         """
         obs, task_reward, terminated, truncated, info = self.env.step(action)
-        act = action
-        if type(act) is not np.ndarray or act.ndim != 1:
+        # One compiled call per step: see "Cost" in the module docstring. The direct call
+        # needs exactly the types it was compiled for (numba's entry does not check dtype
+        # or ndim), so this one test, cheaper than anything numba's dispatch does, decides.
+        if (type(action) is _ndarray and type(obs) is _ndarray and action.dtype is self._act_dtype
+                and obs.dtype is self._obs_dtype and action.ndim == 1 and obs.ndim == 1):
+            act = action
+            direct = True
+        else:
             act = np.asarray(action, dtype=np.float64).reshape(-1)
+            direct = False
         task_reward = float(task_reward)
-        # One compiled call per step: see "Cost" in the module docstring.
-        typed = (type(obs) is np.ndarray and act.dtype is self._act_dtype and obs.dtype is self._obs_dtype
-                 and obs.ndim == 1)
         if self.explanations:
             # :meth:`_next_row` inlined but for the refill: the call would cost as much as
             # taking the row.
             out = next(self._rows, None)
             if out is None:
                 out = self._next_row()
-            reward, b, nonfinite, guarded = (self._direct_explained if typed else _step_explained)(
+            reward, b, nonfinite, guarded = (self._direct_explained if direct else _step_explained)(
                 self._meta, self._f, act, obs, task_reward, terminated or truncated, out)
             obs = out
         else:
-            reward, b, nonfinite, guarded = (self._direct_step if typed else _step)(
+            reward, b, nonfinite, guarded = (self._direct_step if direct else _step)(
                 self._meta, self._f, act, obs, task_reward, terminated or truncated)
         if nonfinite:
             self.nonfinite_values += nonfinite
@@ -520,11 +530,20 @@ def _step_explained(meta, f, act, obs, task_reward, done, out):
         f[row + j] = min(max(f[vo + meta[io + j]], -bound), bound)
     for i in range(n):
         out[i] = obs[i]
-    for i in range(window):
-        src = q + ((head + 1 + i) % window) * size
-        dst = n + i * size
-        for j in range(size):
-            out[dst + j] = f[src + j]
+    # The window in time order is the ring from the oldest row (head + 1) to its end, then
+    # from its start to the newest. Copied through views indexed from 0: an index with an
+    # offset read from ``meta`` keeps numba's negative-index check in the loop, which stops
+    # LLVM from vectorising it and made this copy most of the explanations' cost.
+    ring = f[q : q + window * size]
+    oldest = (head + 1) * size if head + 1 < window else 0
+    first = ring[oldest:]
+    to_first = out[n : n + first.shape[0]]
+    for j in range(first.shape[0]):
+        to_first[j] = first[j]
+    second = ring[:oldest]
+    to_second = out[n + first.shape[0] : n + window * size]
+    for j in range(second.shape[0]):
+        to_second[j] = second[j]
     return res
 
 
