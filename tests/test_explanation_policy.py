@@ -62,6 +62,25 @@ def test_extractor_outputs_obs_and_gru_state_and_trains_the_gru():
     assert not torch.allclose(flat(z), flat(x))
 
 
+def test_a_gated_extractor_starts_without_the_explanations_and_learns_to_open_the_gate():
+    torch.manual_seed(0)
+    obs_dim, window = 4, 8
+    ext = ExplanationExtractor(_box(obs_dim + window * P), obs_dim, window, P, gate=True)
+    x = torch.randn(5, obs_dim + window * P)
+    out = ext(x)
+    torch.testing.assert_close(out[:, :obs_dim], x[:, :obs_dim])
+    assert torch.count_nonzero(out[:, obs_dim:]) == 0  # the untrained agent sees o_t alone
+    head = nn.Linear(ext.features_dim, 1)
+    head(out).pow(2).sum().backward()
+    assert ext.gate.grad.abs().sum() > 0  # ... but the loss reaches the gate
+    opt = torch.optim.Adam(ext.parameters(), lr=1e-2)
+    opt.step()
+    y = x.clone()
+    y[:, obs_dim : obs_dim + P] += 1.0
+    assert not torch.allclose(ext(y)[:, obs_dim:], ext(x)[:, obs_dim:])  # and then the explanations count
+    assert explanation_policy_kwargs(4, 8, P, gate=True)["features_extractor_kwargs"]["gate"] is True
+
+
 def test_extractor_refuses_a_mismatched_layout():
     with pytest.raises(RewardError, match="entries"):
         ExplanationExtractor(_box(10), 4, 8, P)
@@ -72,7 +91,8 @@ def test_policy_kwargs_are_the_papers_network():
     assert kw["net_arch"] == {"pi": [128, 128, 128], "vf": [128, 128, 128]}
     assert kw["activation_fn"] is nn.Tanh
     assert kw["features_extractor_class"] is ExplanationExtractor
-    assert kw["features_extractor_kwargs"] == {"obs_dim": 4, "window": 8, "explanation_size": P, "use_gru": True}
+    assert kw["features_extractor_kwargs"] == {"obs_dim": 4, "window": 8, "explanation_size": P, "use_gru": True,
+                                           "gate": False}
 
 
 def _env(explanations: bool = True, window: int = 8) -> SymbolicRewardWrapper:

@@ -66,7 +66,7 @@ class Log:
 def trained(tmp_path_factory):
     """One real iil-re run on InvertedPendulum with a session, shared by several tests."""
     root = tmp_path_factory.mktemp("sessions")
-    cfg = fast_config(explanation_statistics="refit", bonus_statistics="refit")
+    cfg = fast_config(explanation_statistics="refit", bonus_statistics="refit", explanation_gate=True)
     session = Session.create("pendulum", cfg.to_dict(), root)
     loop = TrainingLoop(cfg, session)
     log = Log(loop)
@@ -121,6 +121,16 @@ def test_each_new_tree_sets_the_whitening_of_its_explanations(trained):
     legacy = {k: v for k, v in loop.config.to_dict().items() if k != "explanation_statistics"}
     assert TrainConfig.from_dict(legacy).explanation_statistics == TrainConfig().explanation_statistics == "running"
     assert loop.config.explanation_statistics == "refit"
+
+
+def test_a_gated_agent_opens_the_gate_on_its_explanations(trained):
+    loop, _, _, _, _ = trained
+    gate = loop.model.policy.features_extractor.gate
+    assert gate is not None and gate.shape == (32,)
+    assert 0 < float(gate.detach().abs().max()) < 1  # it started at zero and PPO's updates moved it
+    legacy = {k: v for k, v in loop.config.to_dict().items() if k != "explanation_gate"}
+    assert TrainConfig.from_dict(legacy).explanation_gate is False
+    assert "explanation_gate" not in TrainConfig(env=PENDULUM, method="iil-r").outcome_settings()
 
 
 def test_each_new_tree_sets_the_normalisation_of_its_bonus(trained):
@@ -384,6 +394,8 @@ def test_config_errors_name_the_problem():
         TrainConfig.from_dict({"env": PENDULUM, "colour": "red"})
     with pytest.raises(TrainingError, match="explanation_statistics must be 'running' or 'refit', got 'fresh'"):
         TrainConfig(env=PENDULUM, explanation_statistics="fresh")
+    with pytest.raises(TrainingError, match="explanation_gate must be true or false, got 'yes'"):
+        TrainConfig(env=PENDULUM, explanation_gate="yes")
     with pytest.raises(TrainingError, match="bonus_statistics must be 'running' or 'refit', got 'reset'"):
         TrainConfig(env=PENDULUM, bonus_statistics="reset")
     with pytest.raises(TrainingError, match="reward_inputs must be 'state-action' or 'state', got 'action'"):
@@ -437,11 +449,11 @@ def test_train_command_creates_and_resumes(tmp_path):
     from iil_studio.cli import main
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
-            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward"]
+            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
-    assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True
+    assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True and s.config["explanation_gate"] is True
     assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method

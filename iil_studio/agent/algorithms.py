@@ -166,6 +166,7 @@ def make_agent(
     *,
     layout: ExplanationLayout | None = None,
     use_gru: bool = True,
+    explanation_gate: bool = False,
     normalize_obs: bool = True,
     device: str = "cpu",
     verbose: int = 0,
@@ -183,6 +184,8 @@ def make_agent(
     :param layout: the observation layout, when the environment cannot tell it.
     :param use_gru: aggregate the explanations with the GRU (``False``: the paper's
         "no GRU" ablation).
+    :param explanation_gate: scale the explanation features by a learned gate that starts
+        at zero (:class:`~iil_studio.agent.explanation_policy.ExplanationExtractor`).
     :param normalize_obs: wrap the environment in ``VecNormalize(norm_reward=False)``.
     :param device: torch device; the networks are small, so the CPU is the default.
     :param verbose: SB3's verbosity.
@@ -199,7 +202,8 @@ def make_agent(
         venv = VecNormalize(venv, norm_obs=True, norm_reward=False)
     if explanations:
         lay = layout or _explanation_layout(venv)
-        policy_kwargs = explanation_policy_kwargs(lay.obs_dim, lay.window, lay.explanation_size, use_gru=use_gru)
+        policy_kwargs = explanation_policy_kwargs(lay.obs_dim, lay.window, lay.explanation_size, use_gru=use_gru,
+                                                    gate=explanation_gate)
     else:
         policy_kwargs = mlp_policy_kwargs()
     policy_kwargs.update(kwargs.pop("policy_kwargs", None) or {})

@@ -12,6 +12,12 @@ one GRU pass serves both.
 
 ``use_gru=False`` is the paper's "no GRU" ablation (Table 3): ``e_bar_t = phi(e_{t-1})``, the
 embedding of the newest explanation alone.
+
+``gate=True`` multiplies ``e_bar_t`` by a learned per-unit scale that starts at zero, so the
+untrained agent acts as PPO on ``o_t`` alone and takes up each explanation unit only as far
+as the policy and value losses find it useful. Without it, the randomly initialised GRU hands
+the actor 32 extra inputs of full scale from the first update on, whose meaning changes at
+every swap of the tree; the README's bench section measures both.
 """
 
 from __future__ import annotations
@@ -54,6 +60,7 @@ class ExplanationExtractor(BaseFeaturesExtractor):
     :param hidden_dim: hidden units of the GRU.
     :param use_gru: aggregate the window with the GRU; ``False`` embeds the newest
         explanation only (the paper's ablation).
+    :param gate: scale ``e_bar_t`` by a learned per-unit gate initialised at zero.
     """
 
     def __init__(
@@ -65,6 +72,7 @@ class ExplanationExtractor(BaseFeaturesExtractor):
         embed_dim: int = EMBED_DIM,
         hidden_dim: int = HIDDEN_DIM,
         use_gru: bool = True,
+        gate: bool = False,
     ) -> None:
         expected = obs_dim + window * explanation_size
         if observation_space.shape != (expected,):
@@ -72,13 +80,15 @@ class ExplanationExtractor(BaseFeaturesExtractor):
                 f"an observation of {obs_dim} entries and {window} explanations of {explanation_size} slots has "
                 f"{expected} entries, but the observation space is {observation_space.shape}"
             )
-        super().__init__(observation_space, features_dim=obs_dim + (hidden_dim if use_gru else embed_dim))
+        e_dim = hidden_dim if use_gru else embed_dim
+        super().__init__(observation_space, features_dim=obs_dim + e_dim)
         self.obs_dim = obs_dim
         self.window = window
         self.explanation_size = explanation_size
         self.use_gru = use_gru
         self.embed = nn.Sequential(nn.Linear(explanation_size, embed_dim), nn.Tanh())
         self.gru = nn.GRU(embed_dim, hidden_dim, batch_first=True) if use_gru else None
+        self.gate = nn.Parameter(torch.zeros(e_dim)) if gate else None
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         """:param observations: (B, obs_dim + window * explanation_size).
@@ -86,9 +96,12 @@ class ExplanationExtractor(BaseFeaturesExtractor):
         obs = observations[:, : self.obs_dim]
         window = observations[:, self.obs_dim :].reshape(-1, self.window, self.explanation_size)
         if self.gru is None:
-            return torch.cat((obs, self.embed(window[:, -1])), dim=1)
-        _, h = self.gru(self.embed(window))
-        return torch.cat((obs, h[-1]), dim=1)
+            e_bar = self.embed(window[:, -1])
+        else:
+            e_bar = self.gru(self.embed(window))[1][-1]
+        if self.gate is not None:
+            e_bar = e_bar * self.gate
+        return torch.cat((obs, e_bar), dim=1)
 
 
 def mlp_policy_kwargs() -> dict[str, Any]:
@@ -98,7 +111,7 @@ def mlp_policy_kwargs() -> dict[str, Any]:
 
 
 def explanation_policy_kwargs(
-    obs_dim: int, window: int, explanation_size: int, *, use_gru: bool = True
+    obs_dim: int, window: int, explanation_size: int, *, use_gru: bool = True, gate: bool = False
 ) -> dict[str, Any]:
     """``policy_kwargs`` for an SB3 on-policy algorithm (PPO, A2C, TRPO) whose actor and
     critic are conditioned on the explanations through :class:`ExplanationExtractor`.
@@ -107,6 +120,7 @@ def explanation_policy_kwargs(
     :param window: explanations in the observation.
     :param explanation_size: slots of one explanation.
     :param use_gru: see :class:`ExplanationExtractor`.
+    :param gate: see :class:`ExplanationExtractor`.
     :return: the keyword arguments, to pass as ``policy_kwargs=``.
     """
     return {
@@ -117,5 +131,6 @@ def explanation_policy_kwargs(
             "window": window,
             "explanation_size": explanation_size,
             "use_gru": use_gru,
+            "gate": gate,
         },
     }

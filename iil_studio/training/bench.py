@@ -229,6 +229,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--explanation-statistics", choices=("running", "refit"), default=d.explanation_statistics,
                    help="methods with explanations: their whitening kept running across trees (running) or set "
                         f"from each new tree (refit); default {d.explanation_statistics}")
+    p.add_argument("--explanation-gate", action="store_true",
+                   help="methods with explanations: their GRU summary scaled by a learned gate that starts at zero")
     p.add_argument("--bonus-statistics", choices=("running", "refit"), default=d.bonus_statistics,
                    help="methods with a bonus: its normalisation kept running across trees (running) or set from "
                         f"each new tree's returns (refit); default {d.bonus_statistics}")
@@ -265,6 +267,7 @@ def run(args: argparse.Namespace) -> int:
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            normalize_reward=args.normalize_reward, snapshot_every=0,
                            explanation_statistics=args.explanation_statistics,
+                           explanation_gate=args.explanation_gate,
                            bonus_statistics=args.bonus_statistics, reward_inputs=args.reward_inputs,
                            checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run

@@ -49,6 +49,9 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--explanation-statistics", choices=("running", "refit"), default=None,
                    help="whiten the explanations with running statistics kept across trees (running, the "
                         "default) or with statistics set from each new tree when it is swapped in (refit)")
+    p.add_argument("--explanation-gate", action="store_true",
+                   help="methods with explanations: scale the GRU's summary of them by a learned gate that starts at "
+                        "zero, so the agent begins as PPO on the task observation")
     p.add_argument("--bonus-statistics", choices=("running", "refit"), default=None,
                    help="normalise the bonus with statistics set from each new tree's returns when it is swapped "
                         "in (refit, the default) or with running statistics kept across trees (running)")
@@ -74,6 +77,8 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
         out["discovery_mode"] = "flat"
     if getattr(args, "normalize_reward", False):
         out["normalize_reward"] = True
+    if getattr(args, "explanation_gate", False):
+        out["explanation_gate"] = True
     if getattr(args, "demonstrations", None) is not None:
         out["demonstrations"] = str(args.demonstrations)
     return out

@@ -134,6 +134,11 @@ class TrainConfig:
         swapped in (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`).
         The default stays ``"running"``: ``"refit"`` whitens every slot correctly but, in the
         10^6-step runs measured both ways (README), did not train better.
+    :param explanation_gate: methods with explanations: scale the GRU's summary of the
+        explanations by a learned per-unit gate that starts at zero, so the agent begins as
+        PPO on the task observation and takes the explanations up as it learns
+        (:class:`~iil_studio.agent.explanation_policy.ExplanationExtractor`). Off by default
+        (the paper's network, and how every session before the setting was made trained).
     :param bonus_statistics: how the bonus is normalised across trees (methods with a
         symbolic bonus): ``"refit"`` (the default) sets the statistics of its returns, at
         every swap, from the new tree's bonus on the agent's latest transitions
@@ -174,6 +179,7 @@ class TrainConfig:
     refit_seconds: float = 10.0
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
     explanation_statistics: Literal["running", "refit"] = "running"
+    explanation_gate: bool = False
     bonus_statistics: Literal["running", "refit"] = "refit"
     reward_inputs: Literal["state-action", "state"] = "state-action"
     dataset_size: int = 10_000
@@ -205,6 +211,8 @@ class TrainConfig:
         if self.explanation_statistics not in ("running", "refit"):
             raise TrainingError("explanation_statistics must be 'running' or 'refit', "
                                 f"got {self.explanation_statistics!r}")
+        if not isinstance(self.explanation_gate, bool):
+            raise TrainingError(f"explanation_gate must be true or false, got {self.explanation_gate!r}")
         if self.bonus_statistics not in ("running", "refit"):
             raise TrainingError(f"bonus_statistics must be 'running' or 'refit', got {self.bonus_statistics!r}")
         if self.reward_inputs not in ("state-action", "state"):
@@ -244,7 +252,7 @@ class TrainConfig:
         if not m.symbolic_bonus:
             unused |= {"beta", "bonus_statistics"}
         if not m.explanations:
-            unused.add("explanation_statistics")
+            unused |= {"explanation_statistics", "explanation_gate"}
         if not m.needs_tree:
             unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode", "reward_inputs"}
         if not self.uses_expert:
@@ -502,7 +510,8 @@ class TrainingLoop:
         if cfg.batch_size is not None:
             overrides["batch_size"] = cfg.batch_size
         layout = self.reward_wrappers[0].explanation_layout if self.reward_wrappers else None
-        self.model = make_agent(cfg.algo, venv, self.method.explanations, seed=cfg.seed, layout=layout, **overrides)
+        self.model = make_agent(cfg.algo, venv, self.method.explanations, seed=cfg.seed, layout=layout,
+                                explanation_gate=cfg.explanation_gate, **overrides)
         self.venv: VecNormalize = self.model.get_env()
         self.mj_model = self.recorders[0].unwrapped.model
         self.buffer: PolicyBuffer | None = None
