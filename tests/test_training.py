@@ -130,7 +130,6 @@ def test_a_gated_agent_opens_the_gate_on_its_explanations(trained):
     assert 0 < float(gate.detach().abs().max()) < 1  # it started at zero and PPO's updates moved it
     legacy = {k: v for k, v in loop.config.to_dict().items() if k != "explanation_gate"}
     assert TrainConfig.from_dict(legacy).explanation_gate is False
-    assert "explanation_gate" not in TrainConfig(env=PENDULUM, method="iil-r").outcome_settings()
 
 
 def test_each_new_tree_sets_the_normalisation_of_its_bonus(trained):
@@ -560,7 +559,7 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert "beta" not in ppo.outcome_settings() and "refit_every" not in ppo.outcome_settings()
     assert "warmup_steps" not in ppo.outcome_settings() and "normalize_reward" in ppo.outcome_settings()
     assert iil_r.outcome_settings() == {k: v for k, v in iil_r.to_dict().items()
-                                        if k not in ("checkpoint_every", "explanation_statistics")}
+                                        if k not in ("checkpoint_every", "explanation_statistics", "explanation_gate")}
     assert TrainConfig(env=PENDULUM, method="iil-r", checkpoint_every=0).outcome_settings() == iil_r.outcome_settings()
     assert "beta" not in iil_e.outcome_settings() and "refit_every" in iil_e.outcome_settings()
     assert "refit_rounds" in gail.outcome_settings() and "discovery_seconds" not in gail.outcome_settings()
@@ -573,6 +572,8 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
             != iil_r.outcome_settings())
     assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="refit").outcome_settings()
             != TrainConfig(env=PENDULUM, method="iil-re").outcome_settings())
+    assert (TrainConfig(env=PENDULUM, method="iil-e", explanation_gate=True).outcome_settings()
+            != iil_e.outcome_settings())
 
 
 def test_steps_to_reach_and_final_return():
