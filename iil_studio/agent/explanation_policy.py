@@ -17,7 +17,7 @@ embedding of the newest explanation alone.
 untrained agent acts as PPO on ``o_t`` alone and takes up each explanation unit only as far
 as the policy and value losses find it useful. Without it, the randomly initialised GRU hands
 the actor 32 extra inputs of full scale from the first update on, whose meaning changes at
-every swap of the tree; the README's bench section measures both.
+every swap of the tree; ``docs/measurements.md`` measures both.
 """
 
 from __future__ import annotations

@@ -64,7 +64,7 @@ past numba's type dispatch. The compiled step and reset allocate nothing and are
 without numba's reference-counted runtime (``_nrt=False``): with it, every array argument is
 wrapped in a freshly allocated ``MemInfo`` on entry and freed on exit, which made a call with
 five arrays more than twice as slow. Copies in compiled code loop over views indexed from 0,
-so that LLVM can vectorise them (see :func:`_step_explained`). The README gives the measured
+so that LLVM can vectorise them (see :func:`_step_explained`). ``docs/measurements.md`` gives the measured
 figures per task.
 :func:`steps_per_second` measures it.
 """

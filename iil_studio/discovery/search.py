@@ -80,7 +80,7 @@ class DiscoveryConfig:
     :param tanh_constant: logit squash (2.5).
     :param temperature: logit temperature (5.0).
     :param entropy_weight: entropy bonus (3e-4).
-    :param update_rule: ``"risk_seeking"`` (default, chosen by measurement; see the README)
+    :param update_rule: ``"risk_seeking"`` (default, chosen by measurement; see ``docs/measurements.md``)
         or ``"reinforce"`` (the paper's moving-average baseline).
     :param epsilon: risk-seeking quantile.
     :param baseline_decay: REINFORCE baseline decay.

@@ -117,8 +117,8 @@ class TrainConfig:
     :param normalize_reward: divide the task reward by a running estimate of the standard
         deviation of its discounted returns (Gymnasium's ``NormalizeReward``, under every
         method's reward wrapper) before ``beta * b`` or ``c`` is added. Off by default, as
-        in the paper, which normalises observations and the bonus only; see the README's
-        bench section for what it changes.
+        in the paper, which normalises observations and the bonus only; see
+        ``docs/measurements.md`` for what it changes.
     :param refit_every: H, epochs between refits of stages 1 and 2 (50).
     :param epoch_steps: environment steps that count as one epoch (one PPO rollout).
     :param warmup_steps: steps of the initial policy that fill the policy buffer first.
@@ -133,7 +133,7 @@ class TrainConfig:
         sets them from each new tree's explanations on the agent's latest inputs when it is
         swapped in (:func:`~iil_studio.agent.algorithms.restart_explanation_statistics`).
         The default stays ``"running"``: ``"refit"`` whitens every slot correctly but, in the
-        10^6-step runs measured both ways (README), did not train better.
+        10^6-step runs measured both ways (``docs/measurements.md``), did not train better.
     :param explanation_gate: methods with explanations: scale the GRU's summary of the
         explanations by a learned per-unit gate that starts at zero, so the agent begins as
         PPO on the task observation and takes the explanations up as it learns
@@ -147,12 +147,13 @@ class TrainConfig:
         as every run before this setting existed did, and as sessions that do not name the
         setting read (once they have counted 10^5 steps they hardly move, so a new tree's
         bonus keeps whatever scale its returns have against the earlier trees'). iIL-r with
-        ``refit`` ended higher in all three pairs of 10^6-step runs measured both ways (README).
+        ``refit`` ended higher in all three pairs of 10^6-step runs measured both ways
+        (``docs/measurements.md``).
     :param reward_inputs: what the discovered trees may read: ``"state-action"`` (the
         default, the paper's: every entry of ``(s, a)``) or ``"state"`` (the observation's
         entries only, so the bonus pays nothing for the action itself; the discriminator
-        still sees ``(s, a)``). Methods whose tree comes from the search only; see the
-        README's bench section for what it changed on the sparse Walker2d.
+        still sees ``(s, a)``). Methods whose tree comes from the search only; see
+        ``docs/measurements.md`` for what it changed on the sparse Walker2d.
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
