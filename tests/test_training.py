@@ -552,6 +552,21 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
     assert {p: p.read_bytes() for p in before} == before
 
 
+def test_bench_runs_flat_discovery_and_keeps_it_apart(tmp_path, capsys):
+    from iil_studio.cli import main
+
+    out = tmp_path / "bench"
+    args = ["bench", "--envs", PENDULUM, "--methods", "iil-r", "--seeds", "0", "--steps", "2048",
+            "--discovery-seconds", "2", "--refit-seconds", "1", "--out", str(out)]
+    assert main([*args, "--flat"]) == 0
+    (session,) = (out / "sessions").glob("*/session.json")
+    assert json.loads(session.read_text())["config"]["discovery_mode"] == "flat"
+    capsys.readouterr()
+    # The grid's hierarchical twin must not pass the flat run off as its own.
+    assert main(args) == 2
+    assert "discovery_mode='flat'" in capsys.readouterr().err
+
+
 def test_outcome_settings_drop_only_what_cannot_change_the_run():
     from iil_studio.training.loop import TrainConfig
 
