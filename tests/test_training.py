@@ -460,6 +460,24 @@ def test_train_command_creates_and_resumes(tmp_path):
     assert Session.open("cli", tmp_path).metrics()[-1]["step"] >= 3072
 
 
+def test_train_refuses_unusable_demonstrations_before_making_a_session(tmp_path, capsys):
+    from iil_studio.cli import main
+    from iil_studio.demonstrations import bundled_demonstrations
+
+    junk = tmp_path / "junk.npz"
+    junk.write_bytes(b"not a zip")
+    walker = tmp_path / "sessions"
+    for demos, message in ((junk, "not a zip archive"),
+                           # HalfCheetah's 17 + 6 inputs are Walker2d's sizes too: the env must decide.
+                           (bundled_demonstrations("HalfCheetah-v5"), "were recorded in HalfCheetah-v5")):
+        args = ["train", "--env", "iil_studio/Walker2dSparse-v0", "--method", "iil-r", "--steps", "512",
+                "--demonstrations", str(demos), "--session", "bad", "--sessions-dir", str(walker), "--quiet"]
+        assert main(args) == 2
+        assert message in capsys.readouterr().err
+        # No half-made session is left to fail again at every resume.
+        assert not (walker / "bad").exists()
+
+
 def test_refit_keeps_locked_constants_and_starts_from_the_edit(tmp_path):
     cfg = fast_config(method="iil-r", steps=1024, refit_every=2)
     loop = TrainingLoop(cfg, Session.create("locks", cfg.to_dict(), tmp_path))

@@ -175,6 +175,9 @@ def load_demonstrations(path: str | Path) -> Demonstrations:
     if not p.is_file():
         raise DemonstrationError(f"{where}: {'is a folder' if p.is_dir() else 'no such file'}, "
                                  "expected a demonstrations .npz")
+    if not zipfile.is_zipfile(p):
+        # np.load would try the file as a pickle and say so, which misleads.
+        raise DemonstrationError(f"{where}: not a readable .npz file (not a zip archive)")
     try:
         with np.load(p, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}

@@ -105,6 +105,10 @@ def open_or_create_session(args: argparse.Namespace, prefix: str,
                                 f"--{k.replace('_', '-')} {clash[k]!r} would change it (leave it out to resume)")
         return session, True
     config = TrainConfig.from_dict({**TrainConfig().to_dict(), **(defaults or {}), **given})
+    if config.uses_expert:
+        # Checked before the folder exists: a session made from a file that cannot be used
+        # would fail again at every resume.
+        config.expert_demonstrations()
     return Session.create(name, config.to_dict(), args.sessions_dir), False
 
 

@@ -54,7 +54,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 from iil_studio.agent.algorithms import ALGORITHMS, METHODS, make_agent, restart_explanation_statistics
 from iil_studio.agent.gail_reward import GailRewardWrapper
 from iil_studio.agent.symbolic_reward import DEFAULT_BETA, SymbolicRewardWrapper
-from iil_studio.demonstrations import bundled_demonstrations, load_demonstrations
+from iil_studio.demonstrations import Demonstrations, bundled_demonstrations, load_demonstrations
 from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryError, Progress
 from iil_studio.discovery.training_signal import fit_metrics
 from iil_studio.expert_cost import DiscriminatorConfig, ExpertCost, PolicyBuffer, build_cost_dataset
@@ -266,6 +266,26 @@ class TrainConfig:
         """The method needs demonstrations and a discriminator."""
         m = METHODS[self.method]
         return m.tree_source is not None or m.gail_reward
+
+    def expert_demonstrations(self) -> Demonstrations:
+        """The demonstrations this run learns its expert cost from (``demonstrations``, else
+        the ones bundled for the task), checked against the task: recorded in its base
+        environment, with its inputs. A file recorded elsewhere can have the same sizes
+        (HalfCheetah and Walker2d both have 17 + 6 inputs), hence the environment check.
+
+        :raises TrainingError: the file is for another task.
+        :raises DemonstrationError: the file is missing, foreign or corrupt.
+        """
+        spec = get_task(self.env)
+        path = Path(self.demonstrations) if self.demonstrations else bundled_demonstrations(self.env)
+        demos = load_demonstrations(path)
+        if demos.env_id != spec.base_env:
+            raise TrainingError(f"demonstrations {path} were recorded in {demos.env_id}; task {self.env} "
+                                f"needs demonstrations of {spec.base_env}")
+        if demos.obs.shape[1] + demos.act.shape[1] != spec.inputs.size:
+            raise TrainingError(f"demonstrations {path} have {demos.obs.shape[1]} + {demos.act.shape[1]} "
+                                f"inputs, task {self.env} has {spec.inputs.size}")
+        return demos
 
 
 def _normalizer_state(n: NormalizeReward) -> list[float]:
@@ -517,11 +537,7 @@ class TrainingLoop:
         self.mj_model = self.recorders[0].unwrapped.model
         self.buffer: PolicyBuffer | None = None
         if cfg.uses_expert:
-            path = Path(cfg.demonstrations) if cfg.demonstrations else bundled_demonstrations(cfg.env)
-            demos = load_demonstrations(path)
-            if demos.obs.shape[1] + demos.act.shape[1] != self.inputs.size:
-                raise TrainingError(f"demonstrations {path} have {demos.obs.shape[1]} + {demos.act.shape[1]} "
-                                    f"inputs, task {cfg.env} has {self.inputs.size}")
+            demos = cfg.expert_demonstrations()
             self.demonstrations = demos
             self.expert_cost = ExpertCost(demos.obs, demos.act, DiscriminatorConfig(seed=cfg.seed), self.inputs)
             self.buffer = PolicyBuffer(demos.obs.shape[1], demos.act.shape[1], cfg.buffer_size, seed=cfg.seed)
