@@ -237,6 +237,19 @@ def test_resume_continues_where_it_stopped(trained, tmp_path):
     assert all(v.version > before[-1]["reward_version"] for v in log.of(NewRewardVersion))
 
 
+@pytest.mark.parametrize("name", ["agent.zip", "vecnormalize.pkl", "expert_cost.pt", "policy_buffer.npz",
+                                  "discovery.pt"])
+def test_a_damaged_checkpoint_file_is_named_and_nothing_stored_changes(trained, tmp_path, name):
+    _, session, _, _, _ = trained
+    copy = tmp_path / "damaged"
+    shutil.copytree(session.folder, copy)
+    (copy / "checkpoints" / "latest" / name).write_bytes(b"garbage")
+    before = {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()}
+    with pytest.raises(TrainingError, match=f"checkpoint file {name} is unreadable"):
+        TrainingLoop.resume(Session.open(copy), steps=4096)  # a new budget must not be stored either
+    assert {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
+
+
 def test_a_killed_run_resumes_from_its_checkpoint_without_repeating_epochs(tmp_path):
     # The disk state of a process killed between two checkpoints: the folder as it is when
     # epoch 5's metrics are out (checkpoints at epochs 1 and 3; training thread, so nothing

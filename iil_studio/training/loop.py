@@ -35,11 +35,12 @@ reward version, the metrics, rollout snapshots, checkpoints and a Rerun recordin
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import queue
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -981,12 +982,15 @@ class TrainingLoop:
         except (OSError, json.JSONDecodeError) as exc:
             raise TrainingError(f"session {self.session.name}: checkpoint unreadable ({exc})") from None
         inner = self.venv.venv
-        self.venv = VecNormalize.load(str(ck / "vecnormalize.pkl"), inner)
-        self.model = ALGORITHMS[self.config.algo].load(ck / "agent.zip", env=self.venv, device="cpu")
+        with self._checkpoint_file("vecnormalize.pkl") as path:
+            self.venv = VecNormalize.load(str(path), inner)
+        with self._checkpoint_file("agent.zip") as path:
+            self.model = ALGORITHMS[self.config.algo].load(path, env=self.venv, device="cpu")
         if self.expert_cost is not None and (ck / "expert_cost.pt").exists():
-            self.expert_cost.load_state_dict(torch.load(ck / "expert_cost.pt", weights_only=False))
+            with self._checkpoint_file("expert_cost.pt") as path:
+                self.expert_cost.load_state_dict(torch.load(path, weights_only=True))
         if self.buffer is not None and (ck / "policy_buffer.npz").exists():
-            with np.load(ck / "policy_buffer.npz") as z:
+            with self._checkpoint_file("policy_buffer.npz") as path, np.load(path, allow_pickle=False) as z:
                 self.buffer.load_state_dict({k: z[k] for k in z.files})
         for w, stats in zip(self.reward_wrappers, state.get("bonus_statistics", [])):
             w.set_statistics(stats)
@@ -1003,7 +1007,21 @@ class TrainingLoop:
             n = min(self.config.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
             self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=self.config.seed + self.version)
             if (ck / "discovery.pt").exists():
-                self.discovery = Discovery.load_state(ck / "discovery.pt", self.dataset)
+                with self._checkpoint_file("discovery.pt") as path:
+                    self.discovery = Discovery.load_state(path, self.dataset)
+
+    @contextlib.contextmanager
+    def _checkpoint_file(self, name: str) -> Iterator[Path]:
+        """Yield the path of one checkpoint file; whatever reading it raises (each library
+        raises its own types for a damaged file) becomes a :class:`TrainingError` naming it."""
+        assert self.session is not None
+        try:
+            yield self.session.checkpoint / name
+        except TrainingError:
+            raise
+        except Exception as exc:
+            raise TrainingError(f"session {self.session.name}: checkpoint file {name} is unreadable "
+                                f"({type(exc).__name__}: {str(exc)[:300]})") from None
 
     def _adopt_latest_version(self) -> None:
         """Put the session's newest stored reward in force. The stored versions are the
@@ -1032,7 +1050,6 @@ class TrainingLoop:
         config = TrainConfig.from_dict(session.config)
         if steps is not None and steps != config.steps:
             config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
-            session.update(config=config.to_dict())
         loop = cls(config, session)
         if session.has_checkpoint():
             loop._load_checkpoint()
@@ -1040,6 +1057,9 @@ class TrainingLoop:
             # Stopped before its first checkpoint: start over, numbering versions after the
             # stored ones (the first discovery then starts from the newest of them).
             loop._adopt_latest_version()
+        if config.to_dict() != TrainConfig.from_dict(session.config).to_dict():
+            # Stored only once the checkpoint has loaded: a resume that fails changes nothing.
+            session.update(config=config.to_dict())
         # Epochs logged after that checkpoint by a process that then died are trained again.
         discarded = session.discard_metrics_after(loop.step)
         if discarded:
