@@ -64,8 +64,7 @@ def run_session(folder: Path, samples: int) -> dict:
     hook = extractor.register_forward_hook(_zero_summary)
     try:
         zeroed, _ = _rollout(loop, samples, seed=10_000)
-        with torch.no_grad():
-            a_zero, _ = loop.model.predict(seen, deterministic=True)
+        a_zero, _ = loop.model.predict(seen, deterministic=True)
     finally:
         hook.remove()
     a_trained, _ = loop.model.predict(seen, deterministic=True)
