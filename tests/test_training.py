@@ -237,7 +237,7 @@ def test_resume_continues_where_it_stopped(trained, tmp_path):
     assert all(v.version > before[-1]["reward_version"] for v in log.of(NewRewardVersion))
 
 
-@pytest.mark.parametrize("name", ["agent.zip", "vecnormalize.pkl", "expert_cost.pt", "policy_buffer.npz",
+@pytest.mark.parametrize("name", ["state.json", "agent.zip", "vecnormalize.pkl", "expert_cost.pt", "policy_buffer.npz",
                                   "discovery.pt"])
 def test_a_damaged_checkpoint_file_is_named_and_nothing_stored_changes(trained, tmp_path, name):
     _, session, _, _, _ = trained

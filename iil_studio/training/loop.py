@@ -977,10 +977,8 @@ class TrainingLoop:
     def _load_checkpoint(self) -> None:
         assert self.session is not None
         ck = self.session.checkpoint
-        try:
-            state = json.loads((ck / "state.json").read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise TrainingError(f"session {self.session.name}: checkpoint unreadable ({exc})") from None
+        with self._checkpoint_file("state.json") as path:
+            state = json.loads(path.read_text())
         inner = self.venv.venv
         with self._checkpoint_file("vecnormalize.pkl") as path:
             self.venv = VecNormalize.load(str(path), inner)
@@ -1048,7 +1046,8 @@ class TrainingLoop:
         :param steps: a new total step budget (default: the stored one).
         """
         config = TrainConfig.from_dict(session.config)
-        if steps is not None and steps != config.steps:
+        new_budget = steps is not None and steps != config.steps
+        if new_budget:
             config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
         loop = cls(config, session)
         if session.has_checkpoint():
@@ -1057,7 +1056,7 @@ class TrainingLoop:
             # Stopped before its first checkpoint: start over, numbering versions after the
             # stored ones (the first discovery then starts from the newest of them).
             loop._adopt_latest_version()
-        if config.to_dict() != TrainConfig.from_dict(session.config).to_dict():
+        if new_budget:
             # Stored only once the checkpoint has loaded: a resume that fails changes nothing.
             session.update(config=config.to_dict())
         # Epochs logged after that checkpoint by a process that then died are trained again.
