@@ -395,6 +395,33 @@ def test_baselines_train(method, tmp_path):
         assert log.of(NewRewardVersion)[0].source == "genetic_programming"
 
 
+def test_a_refit_under_the_swap_margin_keeps_the_tree_in_force(tmp_path):
+    from iil_studio.discovery.hall_of_fame import reward_key
+    from iil_studio.discovery.training_signal import fit_metrics
+    from iil_studio.symbolic.evaluate import evaluate
+
+    # No refit of a tree with R > 0.001 can gain 0.999 in R, so every refit keeps version 1.
+    cfg = fast_config(method="iil-r", swap_margin=0.999)
+    session = Session.create("margin", cfg.to_dict(), tmp_path)
+    loop = TrainingLoop(cfg, session)
+    log = Log(loop)
+    assert loop.run() == "done"
+    versions = log.of(NewRewardVersion)
+    assert [(v.version, v.source) for v in versions] == [(1, "discovery")]
+    assert [v.version for v in session.reward_versions()] == [1]
+    kept = [e for e in session.events() if e["kind"] == "refit_kept"]
+    assert len(kept) >= 1 and all(e["version"] == 1 and e["margin"] == 0.999 for e in kept)
+    assert all(e["found_r"] >= e["kept_r"] > 0.001 for e in kept)
+    assert any("refit kept version 1" in e.message for e in log.of(StageChanged))
+    # The search goes on from the tree in force, and the fit figures are the new data's.
+    assert reward_key(loop.discovery.best) == reward_key(loop.reward)
+    X, cost, fitted_by = session.load_cost_dataset()
+    assert fitted_by == 1
+    assert loop.fit["R"] == pytest.approx(fit_metrics(evaluate(loop.reward, X), cost).r, rel=1e-12)
+    # Every transition was paid by version 1.
+    assert {m["reward_version"] for m in session.metrics()} == {1}
+
+
 def test_config_errors_name_the_problem():
     with pytest.raises(RewardErrorLike, match="unknown method"):
         TrainConfig(env=PENDULUM, method="magic")
@@ -414,6 +441,9 @@ def test_config_errors_name_the_problem():
         TrainConfig(env=PENDULUM, reward_inputs="action")
     with pytest.raises(TrainingError, match="method ppo-gp fits its tree with gplearn"):
         TrainConfig(env=PENDULUM, method="ppo-gp", reward_inputs="state")
+    for bad in (-0.01, 1.0, float("nan"), True, "0.1"):
+        with pytest.raises(TrainingError, match="swap_margin is a gain in R in \\[0, 1\\)"):
+            TrainConfig(env=PENDULUM, swap_margin=bad)
 
 
 def test_session_folder_errors(tmp_path):
@@ -461,11 +491,12 @@ def test_train_command_creates_and_resumes(tmp_path):
     from iil_studio.cli import main
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
-            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate"]
+            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate", "--swap-margin", "0.02"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
     assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True and s.config["explanation_gate"] is True
+    assert s.config["swap_margin"] == 0.02
     assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method
@@ -620,6 +651,8 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
             != TrainConfig(env=PENDULUM, method="iil-re").outcome_settings())
     assert (TrainConfig(env=PENDULUM, method="iil-e", explanation_gate=True).outcome_settings()
             != iil_e.outcome_settings())
+    assert "swap_margin" not in ppo.outcome_settings() and "swap_margin" in iil_r.outcome_settings()
+    assert "swap_margin" not in TrainConfig(env=PENDULUM, method="ppo-gp").outcome_settings()
 
 
 def test_steps_to_reach_and_final_return():

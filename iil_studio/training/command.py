@@ -58,6 +58,9 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reward-inputs", choices=("state-action", "state"), default=None,
                    help="what the discovered trees may read: every entry of (s, a) (state-action, the default, "
                         "the paper's) or the observation's entries only (state)")
+    p.add_argument("--swap-margin", type=float, default=None, metavar="DR",
+                   help="a refit's tree replaces the one in force only if its fit R is higher by at least DR "
+                        f"(default {d.swap_margin:g}: any improvement)")
     p.add_argument("--demonstrations", type=Path, default=None, metavar="NPZ",
                    help="expert demonstrations (default: the bundled ones for the task)")
     p.add_argument("--session", default=None, metavar="NAME", help="session name (new: created; existing: resumed)")
@@ -69,7 +72,7 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
     for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "refit_every", "discovery_seconds",
-                 "refit_seconds", "explanation_statistics", "bonus_statistics", "reward_inputs"):
+                 "refit_seconds", "explanation_statistics", "bonus_statistics", "reward_inputs", "swap_margin"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v

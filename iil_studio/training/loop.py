@@ -155,6 +155,15 @@ class TrainConfig:
         entries only, so the bonus pays nothing for the action itself; the discriminator
         still sees ``(s, a)``). Methods whose tree comes from the search only; see
         ``docs/measurements.md`` for what it changed on the sparse Walker2d.
+    :param swap_margin: methods whose tree comes from the search: a refit's tree replaces the
+        one in force only if it fits the refitted cost better by at least this much (in the
+        search's ``R = 1 / (1 + NRMSE)``, both scored on the new cost dataset's fitting
+        part); otherwise the tree in
+        force stays, with no new version, and the search goes on from it. ``0`` (the default,
+        Algorithm 2 as written) swaps in any improvement. Why: the search returns a tree of
+        another shape at nearly every refit for a gain in ``R`` of a few thousandths, and
+        every such swap gives each explanation slot another node to report, so an agent that
+        learnt to read the slots starts over (``docs/measurements.md``).
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -184,6 +193,7 @@ class TrainConfig:
     explanation_gate: bool = False
     bonus_statistics: Literal["running", "refit"] = "refit"
     reward_inputs: Literal["state-action", "state"] = "state-action"
+    swap_margin: float = 0.0
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -219,6 +229,9 @@ class TrainConfig:
             raise TrainingError(f"bonus_statistics must be 'running' or 'refit', got {self.bonus_statistics!r}")
         if self.reward_inputs not in ("state-action", "state"):
             raise TrainingError(f"reward_inputs must be 'state-action' or 'state', got {self.reward_inputs!r}")
+        if not (isinstance(self.swap_margin, int | float) and not isinstance(self.swap_margin, bool)
+                and math.isfinite(self.swap_margin) and 0 <= self.swap_margin < 1):
+            raise TrainingError(f"swap_margin is a gain in R in [0, 1), got {self.swap_margin!r}")
         if self.reward_inputs == "state" and METHODS[self.method].tree_source == "genetic_programming":
             raise TrainingError(f"method {self.method} fits its tree with gplearn, which reads every input; "
                                 "reward_inputs='state' applies to the iIL methods only")
@@ -257,6 +270,8 @@ class TrainConfig:
             unused |= {"explanation_statistics", "explanation_gate"}
         if not m.needs_tree:
             unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode", "reward_inputs"}
+        if m.tree_source != "discovery":
+            unused |= {"swap_margin"}
         if not self.uses_expert:
             unused |= {"warmup_steps", "discriminator_rounds", "refit_rounds", "dataset_size", "buffer_size",
                        "demonstrations"}
@@ -826,16 +841,38 @@ class TrainingLoop:
                 search = Discovery(self.dataset, dcfg, warm_start=self.reward)
         self.discovery = search
         it0, t0 = search.iteration, search.elapsed
+        # The search starts from the tree in force, scored on the new data.
+        kept, kept_r = search.best, search.best_r
         search.run(budget, None, progress)
+        keep = not first and cfg.swap_margin > 0 and search.best_r < kept_r + cfg.swap_margin
+        if self.session is not None:
+            self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + (0 if keep else 1))
+        if keep:
+            self._keep(search, kept, kept_r, search.iteration - it0)
+            return figures
         best = search.best
         note = ""
         if self.locks and not first:
             best, note = self._apply_locks(best)
-        if self.session is not None:
-            self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + 1)
         self._install(best, "discovery" if first else "refit", iterations=search.iteration - it0,
                       search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note)
         return figures
+
+    def _keep(self, search: Discovery, kept: Reward, kept_r: float, iterations: int) -> None:
+        """A refit whose best tree does not beat the tree in force by ``swap_margin``: the
+        tree in force stays (no new version) and the search goes on from it, so the next
+        refit does not refit the generators to it first."""
+        found_r = search.best_r
+        search.best, search.best_r = kept, kept_r
+        self.fit = self._fit_figures(self.reward)
+        text = (f"refit kept version {self.version}: the search's best R {found_r:.4f} against {kept_r:.4f} "
+                f"in force, under the margin {self.config.swap_margin:g}")
+        if self.session is not None:
+            self.session.append_event("refit_kept", version=self.version, step=self.step, found_r=found_r,
+                                      kept_r=kept_r, margin=self.config.swap_margin, iterations=iterations)
+        if self._recording is not None:
+            self._recording.event(self.step, text)
+        self._emit(StageChanged("discovery", self.step, text, 1.0))
 
     def lock_keys(self) -> list[str]:
         """The locked constants as ``"target/path"`` keys."""
