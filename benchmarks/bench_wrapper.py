@@ -13,6 +13,12 @@ environment, "floor", is a wrapper that enters compiled code once per step with 
 arguments and writes the same ``info`` keys but does no work: what any wrapper built this
 way pays, against which the bonus and explanations can be read.
 
+``--breakdown`` times instead the part of each variant's step that runs after the task's own
+``env.step`` has returned (the median over rounds of its mean nanoseconds per step, resets
+not included): where the wrapper's cost goes. It adds a wrapper with no tree (the constant 0)
+and one that writes the explanations into one reused row instead of a fresh one, which is
+what handing every step a new observation costs.
+
 ``--against OLD/iil_studio/agent/symbolic_reward.py`` adds the wrapper of another checkout
 (loaded from that file) as two more variants in the same rounds, so that a change to the
 wrapper is measured against the code before it in one process, where drift between runs
@@ -24,6 +30,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import sys
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -32,7 +39,7 @@ from common import write_json
 from numba import njit, types
 
 from iil_studio.agent import SymbolicRewardWrapper, steps_per_second
-from iil_studio.agent.symbolic_reward import _array, _direct
+from iil_studio.agent.symbolic_reward import _ROWS, _array, _direct
 from iil_studio.symbolic.tree import random_tree
 from iil_studio.tasks import task_inputs
 
@@ -82,6 +89,52 @@ def time_variants(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int 
             "slowdown_quartiles": {k: [float(q) for q in np.percentile(v, [25, 75])] for k, v in ratio.items()}}
 
 
+class _Clock(gym.Wrapper):
+    """Notes the time at which the task's step returns, under the wrapper being timed."""
+
+    returned = 0
+
+    def step(self, action):
+        out = self.env.step(action)
+        _Clock.returned = time.perf_counter_ns()
+        return out
+
+
+class ReusedRowWrapper(SymbolicRewardWrapper):
+    """The explained wrapper with every observation written into one row: not usable (a
+    caller keeping observations would see them change), only the measure of a fresh row."""
+
+    def _next_row(self) -> np.ndarray:
+        if not hasattr(self, "_row"):
+            self._row = np.empty(self._out_size, dtype=self._out_dtype)
+        self._rows = iter((self._row,) * _ROWS)
+        return self._row
+
+
+def time_after_step(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int = 0) -> dict:
+    """Rounds as in :func:`time_variants`, each variant built on a :class:`_Clock`: the median
+    over rounds of the mean nanoseconds per step from the task's step returning to the
+    variant's step returning (its own work, on the caches the task's step left)."""
+    rng = np.random.default_rng(seed)
+    names = list(envs)
+    per_round: dict[str, list[float]] = {name: [] for name in names}
+    clock = time.perf_counter_ns
+    for r in range(repeats):
+        for i in rng.permutation(len(names)):
+            env = envs[names[i]]
+            env.action_space.seed(seed + r)
+            actions = [env.action_space.sample() for _ in range(steps)]
+            env.reset(seed=seed + r)
+            step, total = env.step, 0
+            for action in actions:
+                _, _, terminated, truncated, _ = step(action)
+                total += clock() - _Clock.returned
+                if terminated or truncated:
+                    env.reset()
+            per_round[names[i]].append(total / steps)
+    return {"ns_after_task_step": {k: float(np.median(v)) for k, v in per_round.items()}}
+
+
 def load_wrapper(path: Path) -> type:
     """``SymbolicRewardWrapper`` of the module at ``path`` (another checkout's copy)."""
     spec = importlib.util.spec_from_file_location("against_symbolic_reward", path)
@@ -101,11 +154,29 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--against", type=Path, default=None,
                     help="symbolic_reward.py of another checkout, timed as the variants '… (against)'")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="time each variant's own work after the task's step instead (see the docstring)")
     args = ap.parse_args()
     against = load_wrapper(args.against) if args.against else None
     out = {}
     for env_id in args.envs.split(","):
         tree = random_tree(np.random.default_rng(3), task_inputs(env_id).size, max_length=40, min_length=30)
+        if args.breakdown:
+            envs = {
+                "nothing": gym.Wrapper(_Clock(gym.make(env_id))),
+                "floor": FloorWrapper(_Clock(gym.make(env_id))),
+                "no tree": SymbolicRewardWrapper(_Clock(gym.make(env_id)), None),
+                "bonus": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree),
+                "bonus+explanations": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
+                "bonus+explanations, reused row": ReusedRowWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
+            }
+            for env in envs.values():
+                steps_per_second(env, 500)
+            res = time_after_step(envs, args.steps, args.repeats)
+            out[env_id] = {"tree_tokens": len(tree), "steps": args.steps, "rounds": args.repeats, **res}
+            print(f"{env_id} (tree of {len(tree)} tokens; ns per step after the task's step, median over "
+                  f"{args.repeats} rounds): " + ", ".join(f"{k} {v:,.0f}" for k, v in res["ns_after_task_step"].items()))
+            continue
         envs = {
             "bare": gym.make(env_id),
             "floor": FloorWrapper(gym.make(env_id)),
