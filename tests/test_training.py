@@ -413,6 +413,7 @@ def test_a_refit_under_the_swap_margin_keeps_the_tree_in_force(tmp_path):
     assert len(kept) >= 1 and all(e["version"] == 1 and e["margin"] == 0.999 for e in kept)
     assert all(e["found_r"] >= e["kept_r"] > 0.001 for e in kept)
     assert any("refit kept version 1" in e.message for e in log.of(StageChanged))
+    assert any("the refit kept it" in e.message for e in log.of(StageChanged) if e.stage == "agent")
     # The search goes on from the tree in force, and the fit figures are the new data's.
     assert reward_key(loop.discovery.best) == reward_key(loop.reward)
     X, cost, fitted_by = session.load_cost_dataset()

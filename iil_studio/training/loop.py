@@ -789,12 +789,13 @@ class TrainingLoop:
         return {"discriminator_loss": last.loss, "discriminator_accuracy": last.accuracy,
                 "expert_cost_expert": last.expert_cost, "expert_cost_agent": last.agent_cost}
 
-    def _refit(self, first: bool) -> dict[str, float]:
-        """Stages 1 and 2, then the swap."""
+    def _refit(self, first: bool) -> bool:
+        """Stages 1 and 2, then the swap; ``False`` when the tree in force was kept instead
+        (:attr:`TrainConfig.swap_margin`)."""
         cfg = self.config
         assert self.expert_cost is not None and self.buffer is not None
         self._set_stage("expert cost", "training the discriminator on expert and agent transitions")
-        figures = self._train_discriminator(cfg.discriminator_rounds if first else cfg.refit_rounds)
+        self._train_discriminator(cfg.discriminator_rounds if first else cfg.refit_rounds)
         n = min(cfg.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
         self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=cfg.seed + self.version)
         budget = cfg.discovery_seconds if first else cfg.refit_seconds
@@ -806,7 +807,7 @@ class TrainingLoop:
             if self.session is not None:
                 self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + 1)
             self._install(result.tree, "genetic_programming")
-            return figures
+            return True
         self._set_stage("discovery", "fitting the reward tree to the expert cost" if first
                         else f"fine-tuning the generators from version {self.version}", 0.0)
         # The inputs are (s, a) with the observation first, so its length marks the state's leaves.
@@ -849,14 +850,14 @@ class TrainingLoop:
             self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + (0 if keep else 1))
         if keep:
             self._keep(search, kept, kept_r, search.iteration - it0)
-            return figures
+            return False
         best = search.best
         note = ""
         if self.locks and not first:
             best, note = self._apply_locks(best)
         self._install(best, "discovery" if first else "refit", iterations=search.iteration - it0,
                       search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note)
-        return figures
+        return True
 
     def _keep(self, search: Discovery, kept: Reward, kept_r: float, iterations: int) -> None:
         """A refit whose best tree does not beat the tree in force by ``swap_margin``: the
@@ -927,8 +928,9 @@ class TrainingLoop:
             self.save_checkpoint()
         if self.method.needs_tree and self._epoch >= self._next_refit and step < cfg.steps:
             self._next_refit = self._epoch + cfg.refit_every
-            self._refit(first=False)
-            self._set_stage("agent", f"training {self.method.label} with reward version {self.version}")
+            kept = not self._refit(first=False)
+            self._set_stage("agent", f"training {self.method.label} with reward version {self.version}"
+                            + (" (the refit kept it: no tree better by the swap margin)" if kept else ""))
         self._epoch_t0 = time.perf_counter()
         self._epoch_step0 = self.step
         # Commands sent by listeners of this epoch's events act before the next step.
