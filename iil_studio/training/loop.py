@@ -158,8 +158,8 @@ class TrainConfig:
     :param swap_margin: methods whose tree comes from the search: a refit's tree replaces the
         one in force only if it fits the refitted cost better by at least this much (in the
         search's ``R = 1 / (1 + NRMSE)``, both scored on the new cost dataset's fitting
-        part); otherwise the tree in
-        force stays, with no new version, and the search goes on from it. ``0`` (the default,
+        part); otherwise the tree in force stays, with no new version (a ``refit_kept``
+        event), and the search goes on from it. ``0`` (the default,
         Algorithm 2 as written) swaps in any improvement. Why: the search returns a tree of
         another shape at nearly every refit for a gain in ``R`` of a few thousandths, and
         every such swap gives each explanation slot another node to report, so an agent that
