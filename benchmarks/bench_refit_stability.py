@@ -11,7 +11,9 @@ reports the same quantity. An agent that learnt what slot ``j`` means keeps that
 only for such slots. It also scores every version on the session's last cost dataset (its
 first ``--samples`` rows), R = 1 / (1 + NRMSE), which says how much fit a swap bought on the
 data the last refit saw, and lists the refits that kept the tree in force
-(``TrainConfig.swap_margin``) with the search's R of the tree it found and of the one kept.
+(``TrainConfig.swap_margin``) with the search's R of the tree it found and of the one kept,
+and, for sessions that store it, what each swap gained in the search's R over the tree it
+replaced.
 """
 
 from __future__ import annotations
@@ -57,10 +59,15 @@ def run_session(folder: Path, samples: int) -> dict:
         r_last = {v.version: fit_metrics(evaluate(v.reward, X), cost).r for v in versions}
     kept = [e for e in session.events() if e.get("kind") == "refit_kept"]
     gains = [e["found_r"] - e["kept_r"] for e in kept]
+    # Sessions since the setting existed store the search's R of each refit's tree and of the
+    # tree it replaced.
+    swaps = [v.metadata["search_r"] - v.metadata["search_r_replaced"] for v in versions
+             if "search_r_replaced" in v.metadata]
     last_two = list(r_last.values())[-2:]
     return {"session": folder.name, "folder": str(folder), "method": config.method,
             "swap_margin": config.swap_margin, "versions": len(versions), "refits_kept": len(kept),
             "kept_gain_median": float(np.median(gains)) if gains else None,
+            "swap_gain_median": float(np.median(swaps)) if swaps else None, "swap_gains": swaps,
             "slots_same": same / filled if filled else 0.0, "slot_pairs": len(versions) - 1,
             "layouts_identical": identical,
             "r_last_data_per_version": r_last,

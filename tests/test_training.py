@@ -105,6 +105,9 @@ def test_reward_versions_are_numbered_stored_and_refit(trained):
     assert [v.version for v in stored] == [v.version for v in versions]
     assert stored[-1].reward == versions[-1].reward
     assert stored[1].metadata["parent"] == 1 and stored[1].metadata["changes"]
+    # A refit stores the search's R of its tree and of the tree it replaced (never higher).
+    assert "search_r" not in stored[0].metadata
+    assert 0 < stored[1].metadata["search_r_replaced"] <= stored[1].metadata["search_r"] <= 1
 
 
 def test_each_new_tree_sets_the_whitening_of_its_explanations(trained):

@@ -855,8 +855,11 @@ class TrainingLoop:
         note = ""
         if self.locks and not first:
             best, note = self._apply_locks(best)
+        # The search's R of the new tree and of the one it replaces, on the same data: what
+        # the swap bought (``bench_refit_stability.py`` reads them).
+        gain = {} if first else {"search_r": search.best_r, "search_r_replaced": kept_r}
         self._install(best, "discovery" if first else "refit", iterations=search.iteration - it0,
-                      search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note)
+                      search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note, **gain)
         return True
 
     def _keep(self, search: Discovery, kept: Reward, kept_r: float, iterations: int) -> None:
