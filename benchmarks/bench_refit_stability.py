@@ -8,7 +8,7 @@ reward versions it counts the explanation slots (:func:`~iil_studio.symbolic.exp
 the nodes at depth <= 3 of the flattened tree in pre-order) of the older version whose node
 the newer one has in the same slot: the same subtree, constants included, so that the slot
 reports the same quantity. An agent that learnt what slot ``j`` means keeps that knowledge
-only for such slots. It also scores every version on the session's last cost dataset (its
+only for such slots; over every refit, one that kept the tree in force keeps every slot. It also scores every version on the session's last cost dataset (its
 first ``--samples`` rows), R = 1 / (1 + NRMSE), which says how much fit a swap bought on the
 data the last refit saw, and lists the refits that kept the tree in force
 (``TrainConfig.swap_margin``) with the search's R of the tree it found and of the one kept,
@@ -59,6 +59,9 @@ def run_session(folder: Path, samples: int) -> dict:
         r_last = {v.version: fit_metrics(evaluate(v.reward, X), cost).r for v in versions}
     kept = [e for e in session.events() if e.get("kind") == "refit_kept"]
     gains = [e["found_r"] - e["kept_r"] for e in kept]
+    # Over every refit, a kept one leaving each slot its node: what the agent sees change.
+    slots_of = {v.version: len(slot_nodes(v.reward)) for v in versions}
+    kept_slots = sum(slots_of.get(int(e["version"]), 0) for e in kept)
     # Sessions since the setting existed store the search's R of each refit's tree and of the
     # tree it replaced.
     swaps = [v.metadata["search_r"] - v.metadata["search_r_replaced"] for v in versions
@@ -69,14 +72,17 @@ def run_session(folder: Path, samples: int) -> dict:
             "kept_gain_median": float(np.median(gains)) if gains else None,
             "swap_gain_median": float(np.median(swaps)) if swaps else None, "swap_gains": swaps,
             "slots_same": same / filled if filled else 0.0, "slot_pairs": len(versions) - 1,
+            "slots_same_per_refit": (same + kept_slots) / (filled + kept_slots) if filled + kept_slots else 0.0,
+            "refits": len(versions) - 1 + len(kept),
             "layouts_identical": identical,
             "r_last_data_per_version": r_last,
             "r_last_gain": (last_two[1] - last_two[0]) if len(last_two) == 2 else None}
 
 
-LINE = ("{session} (margin {swap_margin:g}): {versions} versions, {refits_kept} refits kept; explanation slots "
-        "keeping their node from one version to the next {slots_same:.0%}, identical layouts "
-        "{layouts_identical}/{slot_pairs}; R of the last swap on the last cost data {r_last_gain:+.4f}")
+LINE = ("{session} (margin {swap_margin:g}): {versions} versions, {refits_kept} of {refits} refits kept; explanation "
+        "slots keeping their node from one version to the next {slots_same:.0%} (over every refit, kept ones "
+        "included, {slots_same_per_refit:.0%}), identical layouts {layouts_identical}/{slot_pairs}; R of the last "
+        "swap on the last cost data {r_last_gain:+.4f}")
 
 if __name__ == "__main__":
     report_sessions(__doc__, run_session, LINE, samples=20_000)
