@@ -70,18 +70,25 @@ class FloorWrapper(gym.Wrapper):
         return obs, reward, terminated, truncated, info
 
 
+def paired_rounds(envs: dict[str, gym.Env], repeats: int, seed: int, measure) -> dict[str, list[float]]:
+    """``repeats`` rounds of ``measure(env, round)`` once per variant, in a fresh random order
+    each round; the figures of each variant, round by round."""
+    rng = np.random.default_rng(seed)
+    names = list(envs)
+    figures: dict[str, list[float]] = {name: [] for name in names}
+    for r in range(repeats):
+        for i in rng.permutation(len(names)):
+            figures[names[i]].append(measure(envs[names[i]], r))
+    return figures
+
+
 def time_variants(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int = 0) -> dict:
     """Rounds of one timed block per variant, in random order; see the module docstring.
 
     :return: ``steps_per_s`` (best of the rounds), ``slowdown`` (median over rounds of
         ``time / bare time - 1``) and ``slowdown_quartiles`` (25th and 75th percentiles).
     """
-    rng = np.random.default_rng(seed)
-    names = list(envs)
-    rates = {name: [] for name in names}
-    for _ in range(repeats):
-        for i in rng.permutation(len(names)):
-            rates[names[i]].append(steps_per_second(envs[names[i]], steps))
+    rates = paired_rounds(envs, repeats, seed, lambda env, r: steps_per_second(env, steps))
     bare = np.asarray(rates["bare"])
     ratio = {name: bare / np.asarray(r) - 1.0 for name, r in rates.items()}
     return {"steps_per_s": {k: float(max(v)) for k, v in rates.items()},
@@ -111,27 +118,26 @@ class ReusedRowWrapper(SymbolicRewardWrapper):
         return self._row
 
 
+def _ns_after_step(env: gym.Env, steps: int, seed: int) -> float:
+    """Mean ns per step from the task's step returning (:class:`_Clock`) to ``env.step``
+    returning, over ``steps`` random steps."""
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    env.reset(seed=seed)
+    step, clock, total = env.step, time.perf_counter_ns, 0
+    for action in actions:
+        _, _, terminated, truncated, _ = step(action)
+        total += clock() - _Clock.returned
+        if terminated or truncated:
+            env.reset()
+    return total / steps
+
+
 def time_after_step(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int = 0) -> dict:
     """Rounds as in :func:`time_variants`, each variant built on a :class:`_Clock`: the median
     over rounds of the mean nanoseconds per step from the task's step returning to the
     variant's step returning (its own work, on the caches the task's step left)."""
-    rng = np.random.default_rng(seed)
-    names = list(envs)
-    per_round: dict[str, list[float]] = {name: [] for name in names}
-    clock = time.perf_counter_ns
-    for r in range(repeats):
-        for i in rng.permutation(len(names)):
-            env = envs[names[i]]
-            env.action_space.seed(seed + r)
-            actions = [env.action_space.sample() for _ in range(steps)]
-            env.reset(seed=seed + r)
-            step, total = env.step, 0
-            for action in actions:
-                _, _, terminated, truncated, _ = step(action)
-                total += clock() - _Clock.returned
-                if terminated or truncated:
-                    env.reset()
-            per_round[names[i]].append(total / steps)
+    per_round = paired_rounds(envs, repeats, seed, lambda env, r: _ns_after_step(env, steps, seed + r))
     return {"ns_after_task_step": {k: float(np.median(v)) for k, v in per_round.items()}}
 
 
