@@ -843,13 +843,13 @@ class TrainingLoop:
         self.discovery = search
         it0, t0 = search.iteration, search.elapsed
         # The search starts from the tree in force, scored on the new data.
-        kept, kept_r = search.best, search.best_r
+        in_force, in_force_r = search.best, search.best_r
         search.run(budget, None, progress)
-        keep = not first and cfg.swap_margin > 0 and search.best_r < kept_r + cfg.swap_margin
+        keep = not first and cfg.swap_margin > 0 and search.best_r < in_force_r + cfg.swap_margin
         if self.session is not None:
             self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + (0 if keep else 1))
         if keep:
-            self._keep(search, kept, kept_r, search.iteration - it0)
+            self._keep(search, in_force, in_force_r, search.iteration - it0)
             return False
         best = search.best
         note = ""
@@ -857,7 +857,7 @@ class TrainingLoop:
             best, note = self._apply_locks(best)
         # The search's R of the new tree and of the one it replaces, on the same data: what
         # the swap bought (``bench_refit_stability.py`` reads them).
-        gain = {} if first else {"search_r": search.best_r, "search_r_replaced": kept_r}
+        gain = {} if first else {"search_r": search.best_r, "search_r_replaced": in_force_r}
         self._install(best, "discovery" if first else "refit", iterations=search.iteration - it0,
                       search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note, **gain)
         return True
