@@ -16,8 +16,8 @@ way pays, against which the bonus and explanations can be read.
 ``--breakdown`` times instead the part of each variant's step that runs after the task's own
 ``env.step`` has returned (the median over rounds of its mean nanoseconds per step, resets
 not included): where the wrapper's cost goes. It adds a wrapper with no tree (the constant 0)
-and one that writes the explanations into one reused row instead of a fresh one, which is
-what handing every step a new observation costs.
+and one whose caller keeps every observation, so that each step makes a new array instead
+of reusing the wrapper's row (its own ``append`` is timed too).
 
 ``--against OLD/iil_studio/agent/symbolic_reward.py`` adds the wrapper of another checkout
 (loaded from that file) as two more variants in the same rounds, so that a change to the
@@ -31,6 +31,7 @@ import argparse
 import importlib.util
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import gymnasium as gym
@@ -39,7 +40,7 @@ from common import write_json
 from numba import njit, types
 
 from iil_studio.agent import SymbolicRewardWrapper, steps_per_second
-from iil_studio.agent.symbolic_reward import _ROWS, _array, _direct
+from iil_studio.agent.symbolic_reward import _array, _direct
 from iil_studio.symbolic.tree import random_tree
 from iil_studio.tasks import task_inputs
 
@@ -107,15 +108,23 @@ class _Clock(gym.Wrapper):
         return out
 
 
-class ReusedRowWrapper(SymbolicRewardWrapper):
-    """The explained wrapper with every observation written into one row: not usable (a
-    caller keeping observations would see them change), only the measure of a fresh row."""
+class KeepingWrapper(SymbolicRewardWrapper):
+    """The explained wrapper under a caller that keeps every observation it is given (a
+    trajectory buffer): no row is ever free again, so every step makes a new array."""
 
-    def _next_row(self) -> np.ndarray:
-        if not hasattr(self, "_row"):
-            self._row = np.empty(self._out_size, dtype=self._out_dtype)
-        self._rows = iter((self._row,) * _ROWS)
-        return self._row
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self._kept: deque = deque(maxlen=4)
+
+    def reset(self, **kwargs):
+        out = super().reset(**kwargs)
+        self._kept.append(out[0])
+        return out
+
+    def step(self, action):
+        out = super().step(action)
+        self._kept.append(out[0])
+        return out
 
 
 def _ns_after_step(env: gym.Env, steps: int, seed: int) -> float:
@@ -174,7 +183,7 @@ def main() -> None:
                 "no tree": SymbolicRewardWrapper(_Clock(gym.make(env_id)), None),
                 "bonus": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree),
                 "bonus+explanations": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
-                "bonus+explanations, reused row": ReusedRowWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
+                "bonus+explanations, kept": KeepingWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
             }
             for env in envs.values():
                 steps_per_second(env, 500)

@@ -3,6 +3,7 @@ hot swaps with versions, no non-finite reward ever, and the window of explanatio
 
 from __future__ import annotations
 
+import weakref
 from typing import Any
 
 import gymnasium as gym
@@ -189,8 +190,8 @@ def test_explanation_window_holds_the_previous_explanations_newest_last():
 
 
 def test_kept_observations_with_explanations_are_never_overwritten():
-    # Observations are rows of blocks allocated ahead: a caller that keeps them (a
-    # trajectory buffer) must see each as it was given, across several blocks and resets.
+    # The wrapper reuses its rows when nothing holds them: a caller that keeps every
+    # observation (a trajectory buffer) must see each as it was given, across resets.
     env = SymbolicRewardWrapper(gym.make(ENV), parse("pole_angle * 3 + cart_force", INPUTS), explanations=True)
     env.action_space.seed(0)
     obs, _ = env.reset(seed=0)
@@ -204,6 +205,62 @@ def test_kept_observations_with_explanations_are_never_overwritten():
     for given, copy in kept:
         np.testing.assert_array_equal(given, copy)
     assert len({id(given) for given, _ in kept}) == len(kept)
+
+
+def test_dropped_observations_are_reused_and_held_ones_are_not():
+    # What makes explanations cheap under a VecEnv: a row nobody holds comes back.
+    env = SymbolicRewardWrapper(gym.make(ENV), parse("pole_angle * 3", INPUTS), explanations=True)
+    env.action_space.seed(0)
+    first = weakref.ref(env.reset(seed=0)[0])
+    again = env.step(env.action_space.sample())[0]
+    assert again is first()  # the reset's row, dropped, is the step's
+    # The usual loop holds the latest observation while it steps: two rows take turns.
+    obs, seen = again, set()
+    del again
+    for _ in range(6):
+        nxt = env.step(env.action_space.sample())[0]
+        assert nxt is not obs
+        seen.add(id(nxt))
+        obs = nxt
+    assert len(seen) == 2
+
+
+def test_views_buffers_and_tensors_of_an_observation_keep_it_from_reuse():
+    torch = pytest.importorskip("torch")
+    env = SymbolicRewardWrapper(gym.make(ENV), parse("pole_angle * 3 + cart_force", INPUTS), explanations=True)
+    env.action_space.seed(1)
+    env.reset(seed=1)
+    # (what the caller keeps of an observation, how to read it back whole)
+    ways = [(lambda o: o[2:], lambda k: k), (memoryview, np.asarray),
+            (torch.from_numpy, lambda k: k.numpy()), (lambda o: o.reshape(1, -1), lambda k: k[0])]
+    held = []
+    for keep, read in ways:
+        obs = env.step(env.action_space.sample())[0]
+        kept = keep(obs)
+        held.append((kept, read, read(kept).copy()))
+        del obs
+    for _ in range(50):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    for kept, read, copy in held:
+        np.testing.assert_array_equal(read(kept), copy)
+
+
+def test_a_vecenv_terminal_observation_is_not_overwritten_by_the_reset():
+    # DummyVecEnv keeps the terminal observation in ``info`` and resets before copying it:
+    # the reset must not write into the row the info still holds.
+    venv = DummyVecEnv([lambda: SymbolicRewardWrapper(gym.make(ENV), parse("pole_angle", INPUTS), explanations=True)])
+    venv.seed(0)
+    venv.reset()
+    ends = 0
+    for _ in range(200):
+        obs, _, dones, infos = venv.step(np.array([[3.0]]))  # full force: the pole falls within a few steps
+        if dones[0]:
+            terminal = infos[0]["terminal_observation"]
+            assert abs(terminal[1]) > 0.2 and abs(obs[0, 1]) < 0.01  # fallen, then reset upright
+            ends += 1
+    assert ends >= 5
 
 
 def test_explanation_follows_a_swap_and_padding_is_cleared():

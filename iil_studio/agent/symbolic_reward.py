@@ -53,8 +53,12 @@ the statistics, and so is every explanation value. The final reward is checked a
 **Cost.** Per step, one compiled call (:func:`_step`) stores ``a_t`` beside ``s_t`` in the
 input row, evaluates the tree, stores ``s_{t+1}`` for the next step, updates the bonus
 statistics and computes the final reward; with explanations it also stores ``e_t`` and fills
-the new observation (a row never handed out before, since callers may keep the observations
-they are given).
+the new observation. That observation is one of two rows the wrapper owns, taken only when
+nothing outside holds it any more (its reference count says so: every reference, a view of it
+or a buffer exported from it counts), else a new array: callers may keep the observations they
+are given, and a ``VecEnv``, which copies each one into its own buffer, gets the same row back
+every step. A fresh array on every step was a third of the explanations' cost: making and freeing
+it runs on the cold caches a MuJoCo step leaves.
 A reset is one compiled call too (:func:`_reset`), since episodes can be a few steps long.
 Without a tree the same call runs the constant tree 0. The fixed cost of entering compiled
 code from Python right after a MuJoCo step, on cold caches, is most of the wrapper's cost and
@@ -72,8 +76,8 @@ figures per task.
 from __future__ import annotations
 
 import math
+import sys
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -89,6 +93,7 @@ from iil_studio.symbolic.explain import explanation_indices, explanation_size
 from iil_studio.symbolic.tree import Const, Reward, Tree
 
 _ndarray = np.ndarray  # a module global: one lookup fewer per step than ``np.ndarray``
+_getrefcount = sys.getrefcount
 
 __all__ = [
     "DEFAULT_BETA",
@@ -153,8 +158,6 @@ _HEADER = 14
 # constants and node values.
 _RET, _MEAN, _VAR, _COUNT, _BETA, _GAMMA, _CLIP, _BOUND, _NORMALIZE, _TRAINING, _TASK = range(11)
 _STATE = 11
-#: Observations allocated at once with explanations (see ``SymbolicRewardWrapper.step``).
-_ROWS = 64
 
 
 def _direct(kernel: Any, *arg_types: types.Type) -> Any:
@@ -271,12 +274,18 @@ class SymbolicRewardWrapper(gym.Wrapper):
         q = self._obs_dim + act_space.shape[0]
         self._window = window
         # Allocated by numpy, filled by the compiled step: cheaper than an array made and
-        # boxed inside compiled code. A step's observation is the next row of a block of
-        # fresh rows: taking a row costs a third of allocating an array, and no row is
-        # handed out twice, so callers may keep the observations they are given.
+        # boxed inside compiled code. Two rows, so that a caller holding the latest
+        # observation while it steps (``obs = env.step(policy(obs))[0]``) gets the other;
+        # see "Cost" in the module docstring. Each row owns its memory, so that a view of
+        # it counts as a reference to it (a view of a view of a block would not).
         self._out_size = self._obs_dim + window * size
         self._out_dtype = obs_space.dtype
-        self._rows: Iterator[np.ndarray] = iter(())
+        self._row = np.empty(self._out_size, dtype=self._out_dtype)
+        self._spare = np.empty(self._out_size, dtype=self._out_dtype)
+        row = self._row
+        # A row that only the wrapper holds, read as :meth:`step` reads it (the attribute,
+        # a local, the call's argument): the count it sees when the row is free.
+        self._free_refs = _getrefcount(row)
         # The compiled steps for the spaces' dtypes (what a VecEnv passes), called directly;
         # anything else (other dtypes, lists, 2-D arrays) goes through numba's dispatch.
         self._act_dtype, self._obs_dtype = np.dtype(act_space.dtype), np.dtype(obs_space.dtype)
@@ -405,19 +414,20 @@ class SymbolicRewardWrapper(gym.Wrapper):
         if not self.explanations:
             (self._direct_reset if typed else _reset)(self._meta, self._f, obs)
             return obs, info
-        out = next(self._rows, None)  # :meth:`_next_row` inlined, as in :meth:`step`
-        if out is None:
-            out = self._next_row()
+        out = self._row  # as in :meth:`step`
+        if _getrefcount(out) != self._free_refs:
+            out = self._other_row(out)
         (self._direct_reset_explained if typed else _reset_explained)(self._meta, self._f, obs, out)
         return out, info
 
-    def _next_row(self) -> np.ndarray:
-        # The next observation never handed out before, from a new block when this one is
-        # used up.
-        out = next(self._rows, None)
-        if out is None:
-            self._rows = iter(np.empty((_ROWS, self._out_size), dtype=self._out_dtype))
-            out = next(self._rows)
+    def _other_row(self, held: np.ndarray) -> np.ndarray:
+        # The latest row is held outside: the spare if it is free, else a new array, which
+        # becomes the wrapper's (the held one is the caller's now).
+        spare = self._spare
+        if _getrefcount(spare) == self._free_refs:
+            self._row, self._spare = spare, held
+            return spare
+        out = self._row = np.empty(self._out_size, dtype=self._out_dtype)
         return out
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -440,11 +450,11 @@ class SymbolicRewardWrapper(gym.Wrapper):
             direct = False
         task_reward = float(task_reward)
         if self.explanations:
-            # :meth:`_next_row` inlined but for the refill: the call would cost as much as
-            # taking the row.
-            out = next(self._rows, None)
-            if out is None:
-                out = self._next_row()
+            # The row if nothing outside holds it (see "Cost" in the module docstring); the
+            # test is inlined, since a call would cost as much as the test.
+            out = self._row
+            if _getrefcount(out) != self._free_refs:
+                out = self._other_row(out)
             reward, b, nonfinite, guarded = (self._direct_explained if direct else _step_explained)(
                 self._meta, self._f, act, obs, task_reward, terminated or truncated, out)
             obs = out
