@@ -57,7 +57,7 @@ the new observation. That observation is one of two rows the wrapper owns, taken
 nothing outside holds it any more (its reference count says so: every reference, a view of it
 or a buffer exported from it counts), else a new array: callers may keep the observations they
 are given, and a ``VecEnv``, which copies each one into its own buffer, gets the same row back
-every step. A fresh array on every step was a third of the explanations' cost: making and freeing
+every step. A fresh array on every step was most of the explanations' cost: making and freeing
 it runs on the cold caches a MuJoCo step leaves.
 A reset is one compiled call too (:func:`_reset`), since episodes can be a few steps long.
 Without a tree the same call runs the constant tree 0. The fixed cost of entering compiled
