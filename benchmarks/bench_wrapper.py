@@ -109,12 +109,13 @@ class _Clock(gym.Wrapper):
 
 
 class KeepingWrapper(SymbolicRewardWrapper):
-    """The explained wrapper under a caller that keeps every observation it is given (a
-    trajectory buffer): no row is ever free again, so every step makes a new array."""
+    """The explained wrapper under a caller that keeps the last 256 observations it is given
+    (a trajectory buffer): the wrapper's spare row is free again only once it leaves them, so
+    all but one step in 256 make a new array."""
 
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
-        self._kept: deque = deque(maxlen=4)
+        self._kept: deque = deque(maxlen=256)
 
     def reset(self, **kwargs):
         out = super().reset(**kwargs)

@@ -55,9 +55,9 @@ input row, evaluates the tree, stores ``s_{t+1}`` for the next step, updates the
 statistics and computes the final reward; with explanations it also stores ``e_t`` and fills
 the new observation. That observation is one of two rows the wrapper owns, taken only when
 nothing outside holds it any more (its reference count says so: every reference, a view of it
-or a buffer exported from it counts), else a new array: callers may keep the observations they
-are given, and a ``VecEnv``, which copies each one into its own buffer, gets the same row back
-every step. A fresh array on every step was most of the explanations' cost: making and freeing
+or a buffer exported from it counts), else a row never handed out before: callers may keep the
+observations they are given, and a ``VecEnv``, which copies each one into its own buffer, gets
+the same row back every step. A fresh array on every step was most of the explanations' cost: making and freeing
 it runs on the cold caches a MuJoCo step leaves.
 A reset is one compiled call too (:func:`_reset`), since episodes can be a few steps long.
 Without a tree the same call runs the constant tree 0. The fixed cost of entering compiled
@@ -78,6 +78,7 @@ from __future__ import annotations
 import math
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -158,6 +159,8 @@ _HEADER = 14
 # constants and node values.
 _RET, _MEAN, _VAR, _COUNT, _BETA, _GAMMA, _CLIP, _BOUND, _NORMALIZE, _TRAINING, _TASK = range(11)
 _STATE = 11
+#: Observations allocated at once for callers that keep the wrapper's two rows.
+_BLOCK_ROWS = 64
 
 
 def _direct(kernel: Any, *arg_types: types.Type) -> Any:
@@ -286,6 +289,7 @@ class SymbolicRewardWrapper(gym.Wrapper):
         # A row that only the wrapper holds, read as :meth:`step` reads it (the attribute,
         # a local, the call's argument): the count it sees when the row is free.
         self._free_refs = _getrefcount(row)
+        self._block: Iterator[np.ndarray] = iter(())
         # The compiled steps for the spaces' dtypes (what a VecEnv passes), called directly;
         # anything else (other dtypes, lists, 2-D arrays) goes through numba's dispatch.
         self._act_dtype, self._obs_dtype = np.dtype(act_space.dtype), np.dtype(obs_space.dtype)
@@ -421,13 +425,18 @@ class SymbolicRewardWrapper(gym.Wrapper):
         return out, info
 
     def _other_row(self, held: np.ndarray) -> np.ndarray:
-        # The latest row is held outside: the spare if it is free, else a new array, which
-        # becomes the wrapper's (the held one is the caller's now).
+        # The latest row is held outside: the spare if it is free, else the next row of a
+        # block, handed out once and never reused (taking one costs a third of making an
+        # array; a view of a block's row would not count as a reference to the row, so such
+        # rows never join the two the wrapper reuses).
         spare = self._spare
         if _getrefcount(spare) == self._free_refs:
             self._row, self._spare = spare, held
             return spare
-        out = self._row = np.empty(self._out_size, dtype=self._out_dtype)
+        out = next(self._block, None)
+        if out is None:
+            self._block = iter(np.empty((_BLOCK_ROWS, self._out_size), dtype=self._out_dtype))
+            out = next(self._block)
         return out
 
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
