@@ -669,7 +669,7 @@ def test_steps_to_reach_and_final_return():
 
 
 def test_mean_curve_averages_seeds_over_their_common_epochs():
-    from iil_studio.training.bench import mean_curve, summarise
+    from iil_studio.training.bench import _table, mean_curve, summarise
 
     def run(method, seed, values):
         rows = [{"step": 1024 * (i + 1), "task_return": v} for i, v in enumerate(values)]
@@ -685,6 +685,13 @@ def test_mean_curve_averages_seeds_over_their_common_epochs():
     assert summary["iil-r"]["mean_curve_steps_to_ppo_final"] == 3 * 1024
     assert summary["ppo"]["mean_curve_steps_to_ppo_final"] is None
     assert summary["ppo"]["starts_at_final"] is False
+    # Each seed's own figures, in seed order: seed 0's 3-epoch mean first reaches 5 at its
+    # fourth epoch, seed 1's at its third.
+    assert summary["iil-r"]["per_seed"] == [{"seed": 0, "final_return": 12.0, "steps_to_ppo_final": 4 * 1024},
+                                            {"seed": 1, "final_return": 10.0, "steps_to_ppo_final": 3 * 1024}]
+    assert summary["ppo"]["per_seed"][0]["steps_to_ppo_final"] is None
+    assert "| s0 12.0 @ 4,096; s1 10.0 @ 3,072 |" in _table({"E": summary})
+    assert "| s0 5.0 @ never |" in _table({"E": summary})
 
 
 def test_bench_gives_no_ratio_when_ppo_never_improved():

@@ -143,6 +143,10 @@ def summarise(runs: list[dict[str, Any]],
                 "reached_in": int(np.isfinite(reach).sum()),
                 "disagreement": float(np.mean(dis)) if dis else None,
                 "wall_seconds": float(sum(r["seconds"] for r in rs)),
+                # With three or four seeds the spread is most of the story: keep each one.
+                "per_seed": [{"seed": r["seed"], "final_return": float(f),
+                              "steps_to_ppo_final": float(x) if math.isfinite(x) else None}
+                             for r, f, x in sorted(zip(rs, finals, reach), key=lambda t: t[0]["seed"])],
             }
             if method == "ppo":
                 # A curve that is at its final return from its first window never improved: a
@@ -154,8 +158,9 @@ def summarise(runs: list[dict[str, Any]],
 
 def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
     lines = ["| task | method | final return (mean ± std) | seed-mean curve at PPO's final return | "
-             "steps to PPO's final return (per seed) | disagreement | seeds |",
-             "|---|---|---|---|---|---|---|"]
+             "steps to PPO's final return (mean of the seeds reaching it) | disagreement | seeds | each seed: final return @ steps to "
+             "PPO's final |",
+             "|---|---|---|---|---|---|---|---|"]
     for env, methods in summary.items():
         ppo = methods.get("ppo", methods.get(PPO_REFERENCE, {}))
         ppo_reach = ppo.get("mean_curve_steps_to_ppo_final")
@@ -163,7 +168,7 @@ def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
         for method, s in methods.items():
             if method == PPO_REFERENCE:
                 lines.append(f"| {env} | {method} | {s['final_mean']:.1f} (given) | {ppo_reach:,.0f} (given) | — | — "
-                             "| — |")
+                             "| — | — |")
                 continue
             reach = "—" if s["steps_to_ppo_final"] is None else f"{s['steps_to_ppo_final']:,.0f} ({s['reached_in']}/{s['seeds']})"
             mean_reach = s.get("mean_curve_steps_to_ppo_final")
@@ -173,8 +178,11 @@ def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
             elif mean_reach is not None and ppo_reach and method != "ppo":
                 curve += f" ({mean_reach / ppo_reach:.2f} × PPO's)"
             dis = "—" if s["disagreement"] is None else f"{s['disagreement']:.1%}"
+            each = "; ".join(f"s{p['seed']} {p['final_return']:.1f} @ "
+                             + ("never" if p["steps_to_ppo_final"] is None else f"{p['steps_to_ppo_final']:,.0f}")
+                             for p in s.get("per_seed", []))
             lines.append(f"| {env} | {method} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {curve} | {reach} | {dis} "
-                         f"| {s['seeds']} |")
+                         f"| {s['seeds']} | {each} |")
     return "\n".join(lines) + "\n"
 
 
