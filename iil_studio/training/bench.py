@@ -180,7 +180,7 @@ def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
             dis = "—" if s["disagreement"] is None else f"{s['disagreement']:.1%}"
             each = "; ".join(f"s{p['seed']} {p['final_return']:.1f} @ "
                              + ("never" if p["steps_to_ppo_final"] is None else f"{p['steps_to_ppo_final']:,.0f}")
-                             for p in s.get("per_seed", []))
+                             for p in s["per_seed"])
             lines.append(f"| {env} | {method} | {s['final_mean']:.1f} ± {s['final_std']:.1f} | {curve} | {reach} | {dis} "
                          f"| {s['seeds']} | {each} |")
     return "\n".join(lines) + "\n"
