@@ -1,0 +1,113 @@
+"""Where a finished run's return falls, and whether the falls follow reward swaps.
+
+    python benchmarks/bench_falls.py SESSION [SESSION ...] [--window 50000] [--drop 0.25] [--json PATH]
+
+Each SESSION is a training session folder of any method. Its task return is averaged over
+windows of ``--window`` steps; a *fall* is a window whose mean is more than ``--drop`` (a share)
+below the window before it. A fall is *near a swap* when a new reward version came into force
+in either of its two windows. If swaps caused the falls, the share of falls near a swap would
+be higher in pairs of consecutive windows near a swap than in the other pairs; a run without
+swaps (``ppo``) shows how often the agent falls on its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+from common import write_json
+
+from iil_studio.training.bench import final_return
+from iil_studio.training.loop import TrainConfig
+from iil_studio.training.session import Session
+
+
+def windows(rows: list[dict], width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Start step and mean task return of each window of ``width`` steps that holds an epoch."""
+    steps = np.array([r["step"] for r in rows if r.get("task_return") is not None], dtype=float)
+    ret = np.array([r["task_return"] for r in rows if r.get("task_return") is not None], dtype=float)
+    # Whole windows only: the run's last epochs past the last multiple of ``width`` would
+    # make a window of one or two epochs.
+    starts = np.arange(0, steps.max() - width + 1, width) if steps.size else np.zeros(0)
+    held = [(a, ret[(steps > a) & (steps <= a + width)]) for a in starts]
+    held = [(a, v.mean()) for a, v in held if v.size]
+    return np.array([a for a, _ in held]), np.array([m for _, m in held])
+
+
+def swap_steps(rows: list[dict]) -> list[int]:
+    """Steps of the first epoch logged under each new reward version."""
+    out, prev = [], None
+    for r in rows:
+        v = r.get("reward_version")
+        if prev is not None and v != prev:
+            out.append(int(r["step"]))
+        prev = v
+    return out
+
+
+def run_session(folder: Path, width: int, drop: float) -> dict:
+    """The windows, swaps and falls of one session."""
+    session = Session.open(folder.name, folder.parent)
+    rows = session.metrics()
+    if not rows:
+        raise SystemExit(f"{folder}: no metrics rows")
+    starts, means = windows(rows, width)
+    if means.size < 2:
+        raise SystemExit(f"{folder}: fewer than two whole windows of {width:,} steps; pass a smaller --window")
+    swaps = np.array(swap_steps(rows), dtype=float)
+
+    def near_swap(k: int) -> bool:  # a swap inside windows k-1 and k
+        return bool(((swaps > starts[k - 1]) & (swaps <= starts[k] + width)).any())
+
+    pairs = range(1, len(means))
+    falls = [{"step": int(starts[k]), "before": float(means[k - 1]), "after": float(means[k]),
+              "share": float(1 - means[k] / means[k - 1]), "near_swap": near_swap(k),
+              "steps_since_swap": int(starts[k] - swaps[swaps <= starts[k]].max()) if (swaps <= starts[k]).any() else None}
+             for k in pairs if means[k - 1] > 0 and means[k] < (1 - drop) * means[k - 1]]
+    peak = int(np.argmax(means))
+    return {"session": folder.name, "method": TrainConfig.from_dict(session.config).method,
+            "final": final_return(rows), "peak": float(means[peak]), "peak_step": int(starts[peak]),
+            "swaps": [int(s) for s in swaps], "pairs": len(pairs),
+            "pairs_near_swap": sum(near_swap(k) for k in pairs), "falls": falls,
+            "windows": [round(float(m), 1) for m in means]}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("sessions", nargs="+", type=Path)
+    ap.add_argument("--window", type=int, default=50_000, help="steps a window spans (default 50,000)")
+    ap.add_argument("--drop", type=float, default=0.25, help="share a fall loses at least (default 0.25)")
+    ap.add_argument("--json", type=Path, default=None)
+    args = ap.parse_args()
+    if args.window <= 0 or not 0 < args.drop < 1:
+        ap.error("--window must be positive and --drop between 0 and 1")
+    rows = [run_session(folder, args.window, args.drop) for folder in args.sessions]
+    for r in rows:
+        falls = ", ".join(f"{f['step'] // 1000}k {f['before']:.0f}->{f['after']:.0f}"
+                          f"{' (swap)' if f['near_swap'] else ''}" for f in r["falls"]) or "none"
+        print(f"{r['session']}: final {r['final']:.1f}, peak {r['peak']:.1f} at {r['peak_step'] // 1000}k, "
+              f"{len(r['swaps'])} swaps; falls: {falls}")
+    by_method: dict[str, dict] = {}
+    for r in rows:
+        m = by_method.setdefault(r["method"], {"runs": 0, "falls": 0, "falls_near_swap": 0, "pairs": 0,
+                                               "pairs_near_swap": 0, "peak_to_final": []})
+        m["runs"] += 1
+        m["falls"] += len(r["falls"])
+        m["falls_near_swap"] += sum(f["near_swap"] for f in r["falls"])
+        m["pairs"] += r["pairs"]
+        m["pairs_near_swap"] += r["pairs_near_swap"]
+        m["peak_to_final"].append(1 - r["final"] / r["peak"] if r["peak"] > 0 else None)
+    for method, m in by_method.items():
+        drops = [d for d in m["peak_to_final"] if d is not None]
+        near, far = m["pairs_near_swap"], m["pairs"] - m["pairs_near_swap"]
+        m["fall_rate_near_swap"] = m["falls_near_swap"] / near if near else None
+        m["fall_rate_elsewhere"] = (m["falls"] - m["falls_near_swap"]) / far if far else None
+        print(f"{method}: {m['runs']} runs, {m['falls']} falls in {m['pairs']} window pairs; near a swap "
+              f"{m['falls_near_swap']} in {near} pairs, elsewhere {m['falls'] - m['falls_near_swap']} in {far}; "
+              f"final below peak by {np.median(drops):.0%} (median)")
+    write_json(args.json, {"window": args.window, "drop": args.drop, "methods": by_method, "sessions": rows})
+
+
+if __name__ == "__main__":
+    main()
