@@ -5,9 +5,9 @@
 Each SESSION is a training session folder of any method. Its task return is averaged over
 windows of ``--window`` steps; a *fall* is a window whose mean is more than ``--drop`` (a share)
 below the window before it. A fall is *near a swap* when a new reward version came into force
-in either of its two windows. If swaps caused the falls, the share of falls near a swap would
-be higher in pairs of consecutive windows near a swap than in the other pairs; a run without
-swaps (``ppo``) shows how often the agent falls on its own.
+in either of its two windows. If swaps caused the falls, pairs of consecutive windows near a
+swap would hold falls more often than the other pairs; a run without swaps (``ppo``) shows how
+often the agent falls on its own.
 """
 
 from __future__ import annotations
