@@ -18,15 +18,14 @@ from pathlib import Path
 import numpy as np
 from common import write_json
 
-from iil_studio.training.bench import final_return
+from iil_studio.training.bench import _curve, final_return
 from iil_studio.training.loop import TrainConfig
 from iil_studio.training.session import Session
 
 
 def windows(rows: list[dict], width: int) -> tuple[np.ndarray, np.ndarray]:
     """Start step and mean task return of each window of ``width`` steps that holds an epoch."""
-    steps = np.array([r["step"] for r in rows if r.get("task_return") is not None], dtype=float)
-    ret = np.array([r["task_return"] for r in rows if r.get("task_return") is not None], dtype=float)
+    steps, ret = _curve(rows)
     # Whole windows only: the run's last epochs past the last multiple of ``width`` would
     # make a window of one or two epochs.
     starts = np.arange(0, steps.max() - width + 1, width) if steps.size else np.zeros(0)
@@ -57,19 +56,19 @@ def run_session(folder: Path, width: int, drop: float) -> dict:
         raise SystemExit(f"{folder}: fewer than two whole windows of {width:,} steps; pass a smaller --window")
     swaps = np.array(swap_steps(rows), dtype=float)
 
-    def near_swap(k: int) -> bool:  # a swap inside windows k-1 and k
-        return bool(((swaps > starts[k - 1]) & (swaps <= starts[k] + width)).any())
-
+    # near[k]: a swap inside windows k-1 and k (near[0] is unused).
+    near = [False] + [bool(((swaps > starts[k - 1]) & (swaps <= starts[k] + width)).any())
+                      for k in range(1, len(means))]
     pairs = range(1, len(means))
     falls = [{"step": int(starts[k]), "before": float(means[k - 1]), "after": float(means[k]),
-              "share": float(1 - means[k] / means[k - 1]), "near_swap": near_swap(k),
+              "share": float(1 - means[k] / means[k - 1]), "near_swap": near[k],
               "steps_since_swap": int(starts[k] - swaps[swaps <= starts[k]].max()) if (swaps <= starts[k]).any() else None}
              for k in pairs if means[k - 1] > 0 and means[k] < (1 - drop) * means[k - 1]]
     peak = int(np.argmax(means))
     return {"session": folder.name, "method": TrainConfig.from_dict(session.config).method,
             "final": final_return(rows), "peak": float(means[peak]), "peak_step": int(starts[peak]),
             "swaps": [int(s) for s in swaps], "pairs": len(pairs),
-            "pairs_near_swap": sum(near_swap(k) for k in pairs), "falls": falls,
+            "pairs_near_swap": sum(near[1:]), "falls": falls,
             "windows": [round(float(m), 1) for m in means]}
 
 
