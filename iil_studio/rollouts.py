@@ -223,8 +223,12 @@ class RolloutRecorder(gym.Wrapper):
 
     @property
     def episodes(self) -> int:
-        """Episodes finished so far."""
+        """Episodes finished so far (set from a checkpoint when a session resumes)."""
         return self._episodes
+
+    @episodes.setter
+    def episodes(self, value: int) -> None:
+        self._episodes = int(value)
 
     def drain_transitions(self) -> np.ndarray:
         """The ``(s_t, a_t)`` rows recorded since the last call, (N, q) float64."""

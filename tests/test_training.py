@@ -253,6 +253,77 @@ def test_a_damaged_checkpoint_file_is_named_and_nothing_stored_changes(trained, 
     assert {p: p.read_bytes() for p in copy.rglob("*") if p.is_file()} == before
 
 
+def _files(folder: Path) -> dict[Path, bytes]:
+    return {p: p.read_bytes() for p in folder.rglob("*") if p.is_file() and p.name != ".lock"}
+
+
+def _resume_is_refused(trained, folder: Path, damage: str, match: str) -> None:
+    """Copy the trained session to ``folder``, delete its checkpoint file ``damage``, and
+    check that a resume is refused with ``match`` and changes no stored byte."""
+    shutil.copytree(trained[1].folder, folder)
+    (folder / "checkpoints" / "latest" / damage).unlink()
+    before = _files(folder)
+    with pytest.raises(TrainingError, match=match):
+        TrainingLoop.resume(Session.open(folder), steps=4096)
+    assert _files(folder) == before
+
+
+def test_a_checkpoint_that_lacks_a_file_it_listed_is_refused(trained, tmp_path):
+    _resume_is_refused(trained, tmp_path / "lacking", "policy_buffer.npz", "lacks policy_buffer.npz")
+
+
+def test_a_session_that_trained_is_never_started_over_without_its_checkpoint(trained, tmp_path):
+    _, session, _, _, _ = trained
+    _resume_is_refused(trained, tmp_path / "no-state", "state.json", "has trained .* no complete checkpoint")
+    # A crash inside the checkpoint swap (the latest moved aside, the new one not yet in
+    # place) is recovered from the previous checkpoint.
+    crashed = tmp_path / "mid-swap"
+    shutil.copytree(session.folder, crashed)
+    (crashed / "checkpoints" / "latest").rename(crashed / "checkpoints" / ".previous")
+    step = json.loads((crashed / "checkpoints" / ".previous" / "state.json").read_text())["step"]
+    loop = TrainingLoop.resume(Session.open(crashed))
+    assert loop.step == step and loop.recorders[0].episodes > 0 and loop.recorders[0].training_step == step
+    loop.session.release()
+
+
+def test_one_process_at_a_time_writes_a_session(trained, tmp_path):
+    _, session, _, _, _ = trained
+    copy = tmp_path / "busy"
+    shutil.copytree(session.folder, copy)
+    holder = Session.open(copy)
+    holder.acquire()
+    before = _files(copy)
+    with pytest.raises(SessionError, match="in use by another process"):
+        TrainingLoop.resume(Session.open(copy), steps=4096)
+    assert _files(copy) == before
+    holder.release()
+    loop = TrainingLoop.resume(Session.open(copy), steps=4096)
+    with pytest.raises(SessionError, match="in use"):
+        Session.open(copy).acquire()
+    loop.session.release()
+
+
+def test_damaged_log_lines_and_version_files_are_named_or_set_aside(tmp_path):
+    s = Session.create("logs", fast_config().to_dict(), tmp_path)
+    s.append_metrics({"step": 256, "task_return": 1.0})
+    with open(s.folder / "metrics.jsonl", "a") as f:
+        f.write('{"step": 512, "task_ret')  # what a process killed mid-write leaves
+    again = Session.open(s.folder)
+    again.append_metrics({"step": 512, "task_return": 2.0})
+    with open(s.folder / "metrics.jsonl", "a") as f:
+        f.write("null\n")
+    assert [r["step"] for r in again.metrics()] == [256, 512]
+    with open(s.folder / "metrics.jsonl", "a") as f:
+        f.write('{"step": "late"}\n')
+    with pytest.raises(SessionError, match="row 3 has no whole-number step"):
+        again.discard_metrics_after(0)
+    inputs = task_inputs(PENDULUM)
+    path = s.save_reward_version(1, parse("s0 + s1"), inputs, "file")
+    path.rename(path.with_name("v0002.reward.json"))
+    with pytest.raises(SessionError, match="disagree on the version number"):
+        s.reward_versions()
+
+
 def test_a_killed_run_resumes_from_its_checkpoint_without_repeating_epochs(tmp_path):
     # The disk state of a process killed between two checkpoints: the folder as it is when
     # epoch 5's metrics are out (checkpoints at epochs 1 and 3; training thread, so nothing
@@ -354,6 +425,110 @@ def test_bad_swap_is_refused_and_changes_nothing(tmp_path):
     assert failed and "s40" in failed[0].message
     assert [v.version for v in log.of(NewRewardVersion)] == [1]
     assert [v.version for v in loop.session.reward_versions()] == [1]
+
+
+def test_swaps_that_cannot_be_stored_are_refused_and_training_goes_on(tmp_path):
+    cfg = fast_config(method="iil-r", steps=1024, refit_every=100)
+    session = Session.create("unstorable", cfg.to_dict(), tmp_path)
+    loop = TrainingLoop(cfg, session)
+    log = Log(loop)
+    inputs = task_inputs(PENDULUM)
+    good = parse("pole_angle * 0.5", inputs)
+    # Finite everywhere but about 8e277: its fit figures overflow, and are stored as null.
+    huge = parse("n2(n2(n2(exp(80.0 + 0.0 * pole_angle))))", inputs)
+    clash = {}
+
+    def on(event):
+        if isinstance(event, Metrics) and event.step == 256:
+            loop.send(SwapReward(huge, note="huge"))
+            loop.send(SwapReward(good, note="n", edits=({"kind": "constant", "after": float("nan")},),
+                                 locked=("tree/root.1",)))
+            loop.send(SwapReward(good, edits=("not a record",)))
+            loop.send(SwapReward(good, author=b"bytes"))
+        if isinstance(event, Metrics) and event.step == 512:
+            # Another writer takes the next version number first.
+            clash["path"] = session.save_reward_version(loop.version + 1, good, inputs, "file")
+            clash["bytes"] = clash["path"].read_bytes()
+            loop.send(SwapReward(good))
+
+    loop.subscribe(on)
+    assert loop.run() == "done"
+    versions = log.of(NewRewardVersion)
+    assert [v.reward for v in versions[1:]] == [huge]
+    assert versions[1].fit["RMSE"] is None and session.reward_versions()[1].metadata["fit"]["RMSE"] is None
+    failed = [e.message for e in log.of(CommandFailed)]
+    assert len(failed) == 4, failed
+    assert "JSON" in failed[0] and "edit record must be a mapping" in failed[1] and "author must be text" in failed[2]
+    assert "already exists" in failed[3]
+    assert loop.locks == [] and loop.version == 2
+    assert clash["path"].read_bytes() == clash["bytes"]
+    assert json.loads((session.folder / "session.json").read_text())["status"] == "done"
+
+
+def test_a_stop_is_taken_in_the_expert_cost_stage(tmp_path):
+    cfg = fast_config(method="iil-r", warmup_steps=200_000)
+    loop = TrainingLoop(cfg, Session.create("early", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    loop.subscribe(lambda e: loop.send(Stop()) if isinstance(e, StageChanged) and e.stage == "expert cost" else None)
+    assert loop.run() == "stopped"
+    assert len(loop.buffer) < 1000  # the 200,000 warm-up steps were cut short
+    assert "discovery" not in {e.stage for e in log.of(StageChanged)} and not log.of(NewRewardVersion)
+    assert loop.session.reward_versions() == []
+    with pytest.raises(TrainingError, match="ended"):
+        loop.send(Stop())
+
+
+def test_commands_sent_during_discovery_act_before_the_first_agent_step(tmp_path):
+    cfg = fast_config(method="iil-r", steps=512, refit_every=100)
+    loop = TrainingLoop(cfg, Session.create("early-swap", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    edit = parse("pole_angle * 0.5", task_inputs(PENDULUM))
+    sent = []
+
+    def on(event):
+        if isinstance(event, StageChanged) and event.stage == "discovery" and not sent:
+            sent.append(1)
+            loop.send(SwapReward(edit))
+
+    loop.subscribe(on)
+    assert loop.run() == "done"
+    versions = log.of(NewRewardVersion)
+    assert [(v.version, v.source, v.step) for v in versions] == [(1, "discovery", 0), (2, "edit", 0)]
+    assert {m.values["reward_version"] for m in log.of(Metrics)} == {2}
+
+
+def test_a_stop_during_discovery_stores_a_waiting_edit_but_no_interrupted_search(tmp_path):
+    cfg = fast_config(method="iil-r", steps=512, discovery_seconds=30.0)
+    loop = TrainingLoop(cfg, Session.create("stop-search", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    edit = parse("pole_angle * 0.5", task_inputs(PENDULUM))
+
+    def on(event):
+        if isinstance(event, StageChanged) and event.stage == "discovery" and not log.of(CommandFailed):
+            if not getattr(on, "sent", False):
+                on.sent = True
+                loop.send(SwapReward(edit, note="while searching"))
+                loop.send(Stop())
+
+    loop.subscribe(on)
+    assert loop.run() == "stopped"
+    stored = loop.session.reward_versions()
+    assert [(v.version, v.source) for v in stored] == [(1, "edit")] and stored[0].reward == edit
+    assert loop.step == 0
+
+
+def test_a_subscriber_that_unsubscribes_itself_and_raises_is_dropped_quietly(tmp_path):
+    cfg = fast_config(method="ppo", steps=512)
+    loop = TrainingLoop(cfg, Session.create("unsub", cfg.to_dict(), tmp_path))
+    calls = []
+
+    def once(event):
+        calls.append(event)
+        unsubscribe()
+        raise RuntimeError("gone")
+
+    unsubscribe = loop.subscribe(once)
+    assert loop.run() == "done" and len(calls) == 1
 
 
 def test_pause_resume_and_stop_from_another_thread(tmp_path):
@@ -576,6 +751,19 @@ def test_replay_check_reads_the_recording(trained, capsys):
     assert main(["replay", session.name, "--sessions-dir", str(root), "--check"]) == 0
     assert session.recording_id in capsys.readouterr().out
     assert main(["replay", "nope", "--sessions-dir", str(root), "--check"]) == 2
+
+
+@pytest.mark.parametrize("content", [b"", b"not a recording at all" * 40])
+def test_replay_check_refuses_a_recording_rerun_cannot_decode(trained, tmp_path, capsys, content):
+    from iil_studio.cli import main
+
+    _, session, _, _, _ = trained
+    copy = tmp_path / "bad-rrd"
+    shutil.copytree(session.folder, copy)
+    part = Session.open(copy).recording_parts()[0]
+    part.write_bytes(content)
+    assert main(["replay", str(copy), "--check"]) == 2
+    assert f"{part.name}: rerun cannot read it" in capsys.readouterr().err
 
 
 def test_bench_grid_writes_table_curves_and_json(tmp_path):

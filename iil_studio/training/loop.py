@@ -37,10 +37,11 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import math
 import queue
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any, Literal
@@ -90,6 +91,8 @@ __all__ = [
     "TrainingError",
     "TrainingLoop",
 ]
+
+_log = logging.getLogger(__name__)
 
 Stage = Literal["starting", "expert cost", "discovery", "agent", "paused", "stopped", "finished"]
 
@@ -434,6 +437,26 @@ class SwapReward:
     locked: tuple[str, ...] = ()
 
 
+def _swap_metadata(command: SwapReward) -> dict[str, Any]:
+    """The provenance a swap stores with its version, checked: strings for source, author and
+    note, JSON objects for edits, nothing that JSON cannot hold (NaN, bytes)."""
+    for name in ("source", "author", "note"):
+        value = getattr(command, name)
+        if not isinstance(value, str):
+            raise RewardError(f"a swap's {name} must be text, got {type(value).__name__}")
+    edits = []
+    for e in command.edits:
+        if not isinstance(e, Mapping):
+            raise RewardError(f"an edit record must be a mapping, got {type(e).__name__}")
+        edits.append(dict(e))
+    metadata = {"note": command.note, "edits": edits}
+    try:
+        json.dumps(metadata, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise RewardError(f"a swap's note or edit records cannot be stored as JSON ({exc})") from None
+    return metadata
+
+
 @dataclass(frozen=True)
 class Pause:
     """Stop stepping until :class:`Resume` (or :class:`Stop`)."""
@@ -493,12 +516,13 @@ class TrainingLoop:
         self._commands: queue.Queue[Command] = queue.Queue()
         self._paused = False
         self._stop = False
+        self._ended = False
         self.stage: Stage = "starting"
         self.version = 0
         self.reward: Reward | None = None
         #: Constants a person locked, as (target, path): refits keep their values.
         self.locks: list[tuple[str, str]] = []
-        self.fit: dict[str, float] = {}
+        self.fit: dict[str, float | None] = {}
         self.expert_cost: ExpertCost | None = None
         self.dataset = None
         self.discovery: Discovery | None = None
@@ -563,21 +587,34 @@ class TrainingLoop:
     def subscribe(self, fn: Callable[[Event], None]) -> Callable[[], None]:
         """Call ``fn(event)`` for every later event; returns a function that unsubscribes."""
         self._subscribers.append(fn)
-        return lambda: self._subscribers.remove(fn) if fn in self._subscribers else None
+        return lambda: self._unsubscribe(fn)
+
+    def _unsubscribe(self, fn: Callable[[Event], None]) -> bool:
+        # Another thread may remove it between a membership test and the removal.
+        try:
+            self._subscribers.remove(fn)
+        except ValueError:
+            return False
+        return True
 
     def _emit(self, event: Event) -> None:
         for fn in list(self._subscribers):
             try:
                 fn(event)
             except Exception as exc:  # noqa: BLE001 - a broken listener must not stop training
-                self._subscribers.remove(fn)
+                if not self._unsubscribe(fn):
+                    continue  # gone already (it unsubscribed itself, or was dropped before)
+                message = f"{getattr(fn, '__qualname__', repr(fn))} raised {type(exc).__name__}: {exc}; dropped"
+                _log.warning("event subscriber %s", message)
                 if self.session is not None:
-                    self.session.append_event("subscriber_failed", error=f"{type(exc).__name__}: {exc}")
+                    self.session.append_event("subscriber_failed", error=message)
 
     def send(self, command: Command) -> None:
         """Queue a command; thread-safe. It is carried out between two steps."""
         if not isinstance(command, SwapReward | Pause | Resume | Stop | Checkpoint):
             raise TrainingError(f"not a training command: {command!r}")
+        if self._ended:
+            raise TrainingError(f"training has ended ({self.stage}); {type(command).__name__} cannot be carried out")
         self._commands.put(command)
 
     def pause(self) -> None:
@@ -630,19 +667,21 @@ class TrainingLoop:
             if not self.method.needs_tree:
                 self._emit(CommandFailed("swap_reward", f"method {self.method.name} trains without a reward tree"))
                 return
+            # Everything that can refuse the swap runs before anything changes; the version
+            # file is written first in ``_install``, so a refusal there changes nothing either.
             try:
                 reward = validate_reward(command.reward, self.inputs.size)
-            except RewardError as exc:
-                self._emit(CommandFailed("swap_reward", str(exc)))
-                return
-            try:
                 locks = self._parse_locks(reward, command.locked)
+                metadata = _swap_metadata(command)
+                previous, self.locks = self.locks, locks
+                try:
+                    self._install(reward, command.source, author=command.author, locked=self.lock_keys(), **metadata)
+                except RewardError:
+                    self.locks = previous
+                    raise
             except RewardError as exc:
                 self._emit(CommandFailed("swap_reward", str(exc)))
                 return
-            self.locks = locks
-            self._install(reward, command.source, author=command.author, note=command.note,
-                          edits=[dict(e) for e in command.edits], locked=self.lock_keys())
         if self.session is not None and not isinstance(command, SwapReward):
             self.session.append_event("command", command=type(command).__name__.lower(), step=self.step)
 
@@ -661,13 +700,36 @@ class TrainingLoop:
             out.append((target, path))
         return out
 
-    def _drain_commands(self) -> None:
+    def _poll_stop(self) -> bool:
+        """Whether a :class:`Stop` has arrived, for stages 1 and 2, which only a stop
+        interrupts: other commands stay queued, in order, for the agent stage."""
+        if not self._stop and not self._commands.empty():
+            pending = []
+            for c in self._take_queued():
+                if isinstance(c, Stop):
+                    self._stop = True
+                    if self.session is not None:
+                        self.session.append_event("command", command="stop", step=self.step)
+                else:
+                    pending.append(c)
+            for c in pending:
+                self._commands.put(c)
+        return self._stop
+
+    def _take_queued(self) -> list[Command]:
+        """Every command waiting now, oldest first; the queue is left empty."""
+        out = []
         while True:
             try:
-                command = self._commands.get_nowait()
+                out.append(self._commands.get_nowait())
             except queue.Empty:
-                return
-            self._handle(command)
+                return out
+
+    def _drain_commands(self) -> None:
+        # Handling one may queue more (a listener of its events sends them): those too.
+        while batch := self._take_queued():
+            for command in batch:
+                self._handle(command)
 
     def _between_steps(self) -> bool:
         """Carry out waiting commands; block while paused. False stops SB3's learn()."""
@@ -675,6 +737,15 @@ class TrainingLoop:
             self._drain_commands()
         self._wait_while_paused()
         return not self._stop
+
+    def _finish_commands(self) -> None:
+        """Commands still queued when training ends: a swap is stored (so that a resumed
+        session trains on it) and a checkpoint is the final one; pause, resume and stop mean
+        nothing any more."""
+        while batch := self._take_queued():
+            for command in batch:
+                if isinstance(command, SwapReward):
+                    self._handle(command)
 
     def _wait_while_paused(self) -> None:
         while self._paused and not self._stop:
@@ -685,11 +756,15 @@ class TrainingLoop:
 
     # -- rewards ---------------------------------------------------------------------------
 
-    def _fit_figures(self, reward: Reward) -> dict[str, float]:
+    def _fit_figures(self, reward: Reward) -> dict[str, float | None]:
         if self.dataset is None:
             return {}
-        m = fit_metrics(evaluate(reward, self.dataset.X), self.dataset.cost)
-        return {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement}
+        with np.errstate(over="ignore", invalid="ignore"):
+            m = fit_metrics(evaluate(reward, self.dataset.X), self.dataset.cost)
+        figures = {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement}
+        # A finite tree can still be huge (values near 1e300 square to inf in the RMSE): such
+        # a figure is stored as null, since JSON has no infinity.
+        return {k: float(v) if math.isfinite(v) else None for k, v in figures.items()}
 
     def _latest_inputs(self) -> np.ndarray | None:
         """The last :data:`EXPLANATION_SAMPLES` agent inputs (s, a), oldest first, as
@@ -746,7 +821,7 @@ class TrainingLoop:
             self.session.append_event("reward_version", version=version, source=source, author=author,
                                       step=self.step, changes=changes)
         if self._recording is not None:
-            summary = " ".join(f"{k}={v:.4g}" for k, v in fit.items())
+            summary = " ".join(f"{k}={v:.4g}" for k, v in fit.items() if v is not None)
             self._recording.reward_version(self.step, version, source, infix, as_tree(reward).prefix(), summary)
             for record in metadata.get("edits") or ():
                 self._recording.event(self.step, f"edit by {record.get('author') or author or '?'}: {record.get('kind')} "
@@ -765,6 +840,8 @@ class TrainingLoop:
         for _ in range(math.ceil(self.config.warmup_steps / self.config.n_envs)):
             action, _ = self.model.predict(obs, deterministic=False)
             obs, _, _, _ = self.venv.step(action)
+            if self._poll_stop():
+                break
         self._drain_transitions()
         for r in self.recorders:
             r.drain_rollouts()
@@ -782,7 +859,11 @@ class TrainingLoop:
 
     def _train_discriminator(self, rounds: int) -> dict[str, float]:
         assert self.expert_cost is not None and self.buffer is not None
-        stats = self.expert_cost.train(self.buffer, rounds) if rounds else []
+        stats = []
+        for _ in range(rounds):
+            stats.append(self.expert_cost.train_round(self.buffer))
+            if self._poll_stop():
+                break
         if not stats:
             return {}
         last = stats[-1]
@@ -796,6 +877,8 @@ class TrainingLoop:
         assert self.expert_cost is not None and self.buffer is not None
         self._set_stage("expert cost", "training the discriminator on expert and agent transitions")
         self._train_discriminator(cfg.discriminator_rounds if first else cfg.refit_rounds)
+        if self._stop:
+            return False
         n = min(cfg.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
         self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=cfg.seed + self.version)
         budget = cfg.discovery_seconds if first else cfg.refit_seconds
@@ -818,18 +901,7 @@ class TrainingLoop:
         def progress(p: Progress) -> bool:
             self._emit(StageChanged("discovery", self.step, f"iteration {p.iteration}, best R {p.best_r:.4f}",
                                     min(1.0, p.elapsed / budget) if budget > 0 else None))
-            if not self._commands.empty():
-                # Only a stop interrupts the search; other commands wait for the swap.
-                pending = []
-                while not self._commands.empty():
-                    c = self._commands.get_nowait()
-                    if isinstance(c, Stop):
-                        self._stop = True
-                    else:
-                        pending.append(c)
-                for c in pending:
-                    self._commands.put(c)
-            return not self._stop
+            return not self._poll_stop()
 
         search = self.discovery
         if search is None:
@@ -845,6 +917,9 @@ class TrainingLoop:
         # The search starts from the tree in force, scored on the new data.
         in_force, in_force_r = search.best, search.best_r
         search.run(budget, None, progress)
+        if self._stop:
+            # An interrupted search is not a refit: nothing is stored, the tree in force stays.
+            return False
         keep = not first and cfg.swap_margin > 0 and search.best_r < in_force_r + cfg.swap_margin
         if self.session is not None:
             self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + (0 if keep else 1))
@@ -932,8 +1007,9 @@ class TrainingLoop:
         if self.method.needs_tree and self._epoch >= self._next_refit and step < cfg.steps:
             self._next_refit = self._epoch + cfg.refit_every
             kept = not self._refit(first=False)
-            self._set_stage("agent", f"training {self.method.label} with reward version {self.version}"
-                            + (" (the refit kept it: no tree better by the swap margin)" if kept else ""))
+            if not self._stop:
+                self._set_stage("agent", f"training {self.method.label} with reward version {self.version}"
+                                + (" (the refit kept it: no tree better by the swap margin)" if kept else ""))
         self._epoch_t0 = time.perf_counter()
         self._epoch_step0 = self.step
         # Commands sent by listeners of this epoch's events act before the next step.
@@ -981,7 +1057,12 @@ class TrainingLoop:
         bonus, channels, names = self.node_values(rollout)
         path = None
         if self.session is not None:
-            path = rollout.save(self.session.rollout_folder / f"step-{rollout.step:09d}.npz")
+            path = self.session.rollout_folder / f"step-{rollout.step:09d}.npz"
+            n = 1
+            while path.exists():  # never replace a stored snapshot
+                n += 1
+                path = self.session.rollout_folder / f"step-{rollout.step:09d}-{n}.npz"
+            path = rollout.save(path)
         if self._recording is not None:
             self._recording.rollout(rollout, self.mj_model, bonus, channels, names)
         self._emit(RolloutSnapshot(rollout, bonus, channels, names, path))
@@ -1009,6 +1090,8 @@ class TrainingLoop:
             "bonus_statistics": [w.get_statistics() for w in self.reward_wrappers],
             "reward_statistics": [_normalizer_state(n) for n in self.reward_normalizers],
             "episodes": [r.episodes for r in self.recorders],
+            # What a resume must find: a missing file would otherwise start that part afresh.
+            "files": sorted(p.name for p in tmp.iterdir()),
         }
         (tmp / "state.json").write_text(json.dumps(state, indent=2))
         path = s.commit_checkpoint(tmp)
@@ -1021,6 +1104,12 @@ class TrainingLoop:
         ck = self.session.checkpoint
         with self._checkpoint_file("state.json") as path:
             state = json.loads(path.read_text())
+            counters = {k: int(state[k]) for k in ("step", "epoch", "next_refit", "next_metrics", "next_snapshot",
+                                                   "next_checkpoint")}
+            missing = [name for name in state.get("files", ()) if not (ck / name).exists()]
+            if missing:
+                raise TrainingError(f"session {self.session.name}: the checkpoint lacks {', '.join(missing)} "
+                                    f"(in {ck}); nothing was changed")
         inner = self.venv.venv
         with self._checkpoint_file("vecnormalize.pkl") as path:
             self.venv = VecNormalize.load(str(path), inner)
@@ -1036,12 +1125,15 @@ class TrainingLoop:
             w.set_statistics(stats)
         for n, stats in zip(self.reward_normalizers, state.get("reward_statistics", [])):
             _set_normalizer_state(n, stats)
-        self._epoch = int(state["epoch"])
-        self._next_refit = int(state["next_refit"])
-        self._next_metrics = int(state["next_metrics"])
-        self._next_snapshot = int(state["next_snapshot"])
-        self._next_checkpoint = int(state["next_checkpoint"])
+        self._epoch = counters["epoch"]
+        self._next_refit = counters["next_refit"]
+        self._next_metrics = counters["next_metrics"]
+        self._next_snapshot = counters["next_snapshot"]
+        self._next_checkpoint = counters["next_checkpoint"]
         self.locks = [(str(t), str(p)) for t, p in state.get("locks", [])]
+        for r, episodes in zip(self.recorders, state.get("episodes", [])):
+            r.episodes = episodes
+            r.training_step = counters["step"]
         self._adopt_latest_version()
         if self.expert_cost is not None and self.buffer is not None and len(self.buffer):
             n = min(self.config.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
@@ -1087,24 +1179,39 @@ class TrainingLoop:
         :param session: a session written by an earlier run.
         :param steps: a new total step budget (default: the stored one).
         """
-        config = TrainConfig.from_dict(session.config)
-        new_budget = steps is not None and steps != config.steps
-        if new_budget:
-            config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
-        loop = cls(config, session)
-        if session.has_checkpoint():
-            loop._load_checkpoint()
-        else:
-            # Stopped before its first checkpoint: start over, numbering versions after the
-            # stored ones (the first discovery then starts from the newest of them).
-            loop._adopt_latest_version()
-        if new_budget:
-            # Stored only once the checkpoint has loaded: a resume that fails changes nothing.
-            session.update(config=config.to_dict())
-        # Epochs logged after that checkpoint by a process that then died are trained again.
-        discarded = session.discard_metrics_after(loop.step)
-        if discarded:
-            session.append_event("resume", step=loop.step, discarded_metrics=discarded)
+        session.acquire()  # before anything is read: another process may be writing it
+        try:
+            try:
+                config = TrainConfig.from_dict(session.config)
+                new_budget = steps is not None and steps != config.steps
+                if new_budget:
+                    config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
+            except (TypeError, ValueError) as exc:
+                raise TrainingError(f"session {session.name}: the training config in session.json is invalid "
+                                    f"({exc})") from None
+            loop = cls(config, session)
+            session.recover_checkpoint()
+            if session.has_checkpoint():
+                loop._load_checkpoint()
+            elif isinstance(session.data.get("step"), int) and session.data["step"] > 0:
+                raise TrainingError(
+                    f"session {session.name} has trained {session.data['step']} steps but has no complete checkpoint "
+                    f"({session.checkpoint / 'state.json'} is missing); it is not started over, nothing was changed")
+            else:
+                # Stopped before its first checkpoint: start over, numbering versions after the
+                # stored ones (the first discovery then starts from the newest of them).
+                loop._adopt_latest_version()
+            session.check_metrics()
+            if new_budget:
+                # Stored only once the checkpoint has loaded: a resume that fails changes nothing.
+                session.update(config=config.to_dict())
+            # Epochs logged after that checkpoint by a process that then died are trained again.
+            discarded = session.discard_metrics_after(loop.step)
+            if discarded:
+                session.append_event("resume", step=loop.step, discarded_metrics=discarded)
+        except BaseException:
+            session.release()
+            raise
         return loop
 
     def run(self) -> str:
@@ -1113,6 +1220,7 @@ class TrainingLoop:
 
         cfg = self.config
         if self.session is not None:
+            self.session.acquire()
             self._recording = SessionRecording(self.session.new_recording_part(), self.session.recording_id)
             self.session.update(status="running")
         threads = torch.get_num_threads()
@@ -1123,12 +1231,12 @@ class TrainingLoop:
                 if cfg.uses_expert:
                     self._set_stage("expert cost", f"running the initial policy for {cfg.warmup_steps} steps")
                     self._collect_warmup()
-                    if self.method.gail_reward:
+                    if self.method.gail_reward and not self._stop:
                         self._train_discriminator(cfg.discriminator_rounds)
                         cost = self.expert_cost.step_cost()
                         for w in self.gail_wrappers:
                             w.set_cost(cost)
-                    else:
+                    elif not self._stop:
                         self._refit(first=True)
                 self._next_refit = cfg.refit_every
             elif self.method.gail_reward and self.expert_cost is not None:
@@ -1139,17 +1247,30 @@ class TrainingLoop:
             if remaining > 0 and not self._stop:
                 self._set_stage("agent", f"training {self.method.label}"
                                 + (f" with reward version {self.version}" if self.version else ""))
+                # Commands held during stages 1 and 2 act before the first agent step.
+                self._between_steps()
+            if remaining > 0 and not self._stop:
                 self._epoch_t0, self._epoch_step0 = time.perf_counter(), self.step
                 self.model.learn(remaining, callback=_Callback(self), reset_num_timesteps=False, progress_bar=False)
             reason = "stopped" if self._stop else "done"
+            self._ended = True
+            self._finish_commands()
             self.save_checkpoint()
             self._set_stage("stopped" if self._stop else "finished")
             if self.session is not None:
                 self.session.update(status=reason, step=self.step)
             self._emit(Finished(reason, self.step))
             return reason
+        except BaseException as exc:
+            self._ended = True
+            if self.session is not None:
+                with contextlib.suppress(Exception):  # the error being raised says more than this one
+                    self.session.update(status="failed", error=f"{type(exc).__name__}: {exc}")
+            raise
         finally:
             torch.set_num_threads(threads)
             if self._recording is not None:
                 self._recording.close()
                 self._recording = None
+            if self.session is not None:
+                self.session.release()

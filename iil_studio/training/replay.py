@@ -9,12 +9,15 @@ reads each part back (``rerun rrd stats``) and prints what it holds.
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 __all__ = ["add_arguments", "rerun_executable", "run"]
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 def rerun_executable() -> str:
@@ -49,9 +52,14 @@ def run(args: argparse.Namespace) -> int:
     if args.check:
         for part in parts:
             out = subprocess.run([exe, "rrd", "stats", str(part)], capture_output=True, text=True)
-            if out.returncode != 0:
-                raise SessionError(f"{part}: rerun cannot read it: {out.stderr.strip().splitlines()[-1:]}")
-            print(f"{part}: readable, {part.stat().st_size} bytes")
+            # ``rrd stats`` exits 0 on a file it cannot decode: it logs ERROR and counts nothing.
+            errors = [line for line in out.stderr.splitlines() if "ERROR" in line]
+            chunks = re.search(r"^num_chunks = ([\d\s]+)$", out.stdout, re.MULTILINE)
+            n = int(re.sub(r"\s", "", chunks.group(1))) if chunks else 0
+            if out.returncode != 0 or errors or n == 0:
+                why = (errors or out.stderr.strip().splitlines() or ["it holds no data"])[-1]
+                raise SessionError(f"{part}: rerun cannot read it: {_ANSI.sub('', why).strip()[:300]}")
+            print(f"{part}: readable, {n:,} chunks, {part.stat().st_size:,} bytes")
         print(f"recording id {session.recording_id}, {len(parts)} part(s)")
         return 0
     command = [exe, *(["--serve-web"] if args.web else []), *map(str, parts)]

@@ -22,11 +22,15 @@ Studio, is refused with a message naming the file.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import math
+import os
 import re
 import shutil
 import uuid
+import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +51,7 @@ _SCHEMA_VERSION = 1
 #: Where sessions live unless told otherwise (relative to the working directory).
 DEFAULT_ROOT = Path("sessions")
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
+_VERSION_FILE = re.compile(r"^v(\d{4,})\.reward\.json$")
 
 
 class SessionError(RewardError):
@@ -92,6 +97,46 @@ class Session:
     def __init__(self, folder: Path, data: dict[str, Any]) -> None:
         self.folder = folder
         self.data = data
+        self._lock_fd: int | None = None
+        self._tails_checked: set[str] = set()
+
+    # -- one writer at a time --------------------------------------------------------------
+
+    def acquire(self) -> None:
+        """Take the session's writer lock (an exclusive ``flock`` on ``.lock``, released by
+        :meth:`release` or when the process ends, however it ends), so that two trainings
+        cannot write one session; holding it already is fine.
+
+        :raises SessionError: another process holds it.
+        """
+        if self._lock_fd is not None:
+            return
+        path = self.folder / ".lock"
+        try:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise SessionError(f"session {self.folder}: cannot open its lock file ({exc})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = os.pread(fd, 32, 0).decode(errors="replace").strip() or "?"
+            os.close(fd)
+            raise SessionError(f"session {self.name} is in use by another process (pid {holder}); "
+                               "stop it first, or choose another session") from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        self._lock_fd = fd
+
+    def release(self) -> None:
+        """Give the writer lock back (nothing if not held)."""
+        if self._lock_fd is not None:
+            fd, self._lock_fd = self._lock_fd, None
+            with contextlib.suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_UN)
+            os.close(fd)
+
+    def __del__(self) -> None:
+        self.release()
 
     # -- creating and opening --------------------------------------------------------------
 
@@ -212,7 +257,11 @@ class Session:
         for path in sorted((self.folder / "rewards").glob("v*.reward.json")):
             rf: RewardFile = load_reward(path)
             meta = dict(rf.metadata)
-            out.append(RewardVersion(int(meta.get("version", 0)), rf.reward, str(meta.get("source", "")), meta, path))
+            number = _VERSION_FILE.match(path.name)
+            if number is None or meta.get("version") != int(number.group(1)):
+                raise SessionError(f"{path}: the file name and its metadata disagree on the version number "
+                                   f"({meta.get('version')!r}); the session's reward versions cannot be trusted")
+            out.append(RewardVersion(int(meta["version"]), rf.reward, str(meta.get("source", "")), meta, path))
         return out
 
     def latest_reward(self) -> RewardVersion | None:
@@ -225,8 +274,15 @@ class Session:
     def _append(self, name: str, record: Mapping[str, Any]) -> None:
         line = json.dumps(record, allow_nan=False, default=float) + "\n"
         try:
-            with open(self.folder / name, "a", encoding="utf-8") as f:
-                f.write(line)
+            with open(self.folder / name, "a+b") as f:
+                if name not in self._tails_checked:
+                    # A process killed mid-write leaves a torn last line: the new line must not
+                    # be glued to it (both would be lost), so it starts on a line of its own.
+                    self._tails_checked.add(name)
+                    end = f.seek(0, os.SEEK_END)
+                    if end and os.pread(f.fileno(), 1, end - 1) != b"\n":
+                        line = "\n" + line
+                f.write(line.encode("utf-8"))
         except OSError as exc:
             raise SessionError(f"session {self.name}: cannot append to {name} ({exc})") from None
 
@@ -242,17 +298,28 @@ class Session:
         path = self.folder / name
         if not path.exists():
             return
-        with open(path, encoding="utf-8") as f:
+        with open(path, encoding="utf-8", errors="replace") as f:
             for line in f:
-                # A process killed mid-write leaves at most one torn last line.
+                # A process killed mid-write leaves a torn line (kept on a line of its own by
+                # ``_append``); it holds no complete record.
                 try:
-                    yield json.loads(line)
+                    row = json.loads(line)
                 except json.JSONDecodeError:
                     continue
+                if isinstance(row, dict):
+                    yield row
 
     def metrics(self) -> list[dict[str, Any]]:
         """Every row of ``metrics.jsonl``."""
         return list(self._read_lines("metrics.jsonl"))
+
+    def check_metrics(self) -> None:
+        """Raise :class:`SessionError` naming the first row of ``metrics.jsonl`` whose
+        ``step`` is not a whole number (every reader orders rows by it)."""
+        for i, row in enumerate(self.metrics(), 1):
+            step = row.get("step")
+            if isinstance(step, bool) or not isinstance(step, int):
+                raise SessionError(f"{self.folder / 'metrics.jsonl'}: row {i} has no whole-number step ({step!r})")
 
     def discard_metrics_after(self, step: int) -> int:
         """Set aside the metrics rows past ``step``, the step of the checkpoint a resume starts from.
@@ -264,6 +331,7 @@ class Session:
 
         :return: how many rows were set aside.
         """
+        self.check_metrics()
         rows = self.metrics()
         late = [r for r in rows if int(r.get("step", 0)) > step]
         if not late:
@@ -304,7 +372,7 @@ class Session:
         try:
             with np.load(self.dataset_path, allow_pickle=False) as z:
                 return z["X"], z["y"], int(z["version"])
-        except (OSError, ValueError, KeyError) as exc:
+        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
             raise SessionError(f"{self.dataset_path}: unreadable cost dataset ({exc})") from None
 
     # -- rollouts, checkpoints, recording ----------------------------------------------------
@@ -326,6 +394,20 @@ class Session:
     def has_checkpoint(self) -> bool:
         """A complete checkpoint exists."""
         return (self.checkpoint / "state.json").is_file()
+
+    def recover_checkpoint(self) -> bool:
+        """After a crash inside :meth:`commit_checkpoint` (the latest checkpoint moved aside,
+        the new one not yet in its place), put the previous complete checkpoint back.
+
+        :return: whether a checkpoint was recovered.
+        """
+        previous = self.folder / "checkpoints" / ".previous"
+        if self.has_checkpoint() or not (previous / "state.json").is_file():
+            return False
+        if self.checkpoint.exists():
+            self.checkpoint.rename(self.folder / "checkpoints" / f".incomplete-{utc_now().replace(':', '')}")
+        previous.rename(self.checkpoint)
+        return True
 
     def new_checkpoint_folder(self) -> Path:
         """An empty folder to write a checkpoint into, then :meth:`commit_checkpoint`."""
