@@ -474,8 +474,9 @@ def test_a_stop_is_taken_in_the_expert_cost_stage(tmp_path):
     assert len(loop.buffer) < 1000  # the 200,000 warm-up steps were cut short
     assert "discovery" not in {e.stage for e in log.of(StageChanged)} and not log.of(NewRewardVersion)
     assert loop.session.reward_versions() == []
+    loop.send(Stop())  # a late stop asks for nothing more
     with pytest.raises(TrainingError, match="ended"):
-        loop.send(Stop())
+        loop.send(SwapReward(parse("pole_angle * 0.5", task_inputs(PENDULUM))))
 
 
 def test_commands_sent_during_discovery_act_before_the_first_agent_step(tmp_path):
@@ -804,6 +805,10 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
     before = {p: p.read_bytes() for p in (out / "sessions").glob("*/session.json")}
     assert main([*args, "--beta", "0.05"]) == 0
     assert {p: p.read_bytes() for p in before} == before
+    # A finished session whose metrics were cut short is not summarised.
+    metrics = killed / "metrics.jsonl"
+    metrics.write_text("".join(metrics.read_text().splitlines(keepends=True)[:-1]))
+    assert main(args) == 2
 
 
 def test_bench_runs_flat_discovery_and_keeps_it_apart(tmp_path, capsys):

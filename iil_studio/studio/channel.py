@@ -74,7 +74,7 @@ def _worker(session_folder: str, steps: int | None, commands: Any, events: Any, 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     try:
-        from iil_studio.training.loop import TrainingLoop
+        from iil_studio.training.loop import CommandFailed, TrainingError, TrainingLoop
         from iil_studio.training.session import Session
 
         loop = TrainingLoop.resume(Session.open(session_folder), steps)
@@ -89,7 +89,10 @@ def _worker(session_folder: str, steps: int | None, commands: Any, events: Any, 
                 command = commands.get()
                 if command is None:
                     return
-                loop.send(command)
+                try:
+                    loop.send(command)
+                except TrainingError as exc:  # training ended while the command was on its way
+                    events.put(CommandFailed(type(command).__name__.lower(), str(exc)))
 
         threading.Thread(target=read_commands, daemon=True, name="iil-commands").start()
         reason = loop.run()

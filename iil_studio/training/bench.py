@@ -325,6 +325,15 @@ def run(args: argparse.Namespace) -> int:
             seconds = spent + time.perf_counter() - t0
             session.update(bench_seconds=seconds)
         rows = session.metrics()
+        stored_step = session.data.get("step")
+        if not rows or (isinstance(stored_step, int) and rows[-1].get("step", 0) <= stored_step - cfg.epoch_steps):
+            from iil_studio.cli import UserError
+
+            # A finished session whose metrics stop short was cut or damaged on disk: a final
+            # return from it would be a figure of another length of training.
+            last = rows[-1].get("step") if rows else None
+            raise UserError(f"{session.folder}: metrics.jsonl ends at step {last} but the session trained "
+                            f"{stored_step} steps; its figures are incomplete (give the grid another --out)")
         last_fit = [r for r in rows if r.get("disagreement") is not None]
         runs.append({"env": cfg.env, "method": cfg.method, "seed": cfg.seed, "metrics": rows, "seconds": seconds,
                      "final_return": final_return(rows),

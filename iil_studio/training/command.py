@@ -68,6 +68,10 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
                    help="folder of sessions (default ./sessions)")
 
 
+#: The settings that :func:`config_from_args` takes from flags without a value.
+_FLAGS = {"discovery_mode": "--flat", "normalize_reward": "--normalize-reward", "explanation_gate": "--explanation-gate"}
+
+
 def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
@@ -104,8 +108,10 @@ def open_or_create_session(args: argparse.Namespace, prefix: str,
         clash = {k: v for k, v in given.items() if k != "steps" and stored.get(k) != v}
         if clash:
             k = sorted(clash)[0]
+            # Settings given by a bare flag (``--flat`` sets discovery_mode) are named by it.
+            option = _FLAGS.get(k) or f"--{k.replace('_', '-')} {clash[k]!r}"
             raise TrainingError(f"session {name} was created with {k}={stored.get(k)!r}; "
-                                f"--{k.replace('_', '-')} {clash[k]!r} would change it (leave it out to resume)")
+                                f"{option} would change it (leave it out to resume)")
         return session, True
     config = TrainConfig.from_dict({**TrainConfig().to_dict(), **(defaults or {}), **given})
     if config.uses_expert:

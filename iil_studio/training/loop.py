@@ -610,10 +610,16 @@ class TrainingLoop:
                     self.session.append_event("subscriber_failed", error=message)
 
     def send(self, command: Command) -> None:
-        """Queue a command; thread-safe. It is carried out between two steps."""
+        """Queue a command; thread-safe. It is carried out between two steps.
+
+        :raises TrainingError: not a command, or training has ended (a late :class:`Stop`
+            is ignored).
+        """
         if not isinstance(command, SwapReward | Pause | Resume | Stop | Checkpoint):
             raise TrainingError(f"not a training command: {command!r}")
         if self._ended:
+            if isinstance(command, Stop):
+                return  # stopped already: a late Ctrl-C or SIGTERM asks for nothing more
             raise TrainingError(f"training has ended ({self.stage}); {type(command).__name__} cannot be carried out")
         self._commands.put(command)
 
