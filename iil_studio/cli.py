@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import math
 import sys
 from collections.abc import Sequence
+from decimal import Decimal, InvalidOperation
 
 from iil_studio import __version__
 
@@ -29,17 +31,49 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+#: Largest count an option takes (steps, epochs, ...): far beyond any run, small enough to
+#: stay exact in JSON and float64.
+MAX_COUNT = 10**12
+
+
 def positive_int(text: str) -> int:
-    """argparse type: a whole number >= 1, also written as ``1e6``."""
+    """argparse type: a whole number from 1 to :data:`MAX_COUNT`, also written as ``1e6``."""
     try:
-        number = float(text) if "e" in text.lower() else int(text)
+        # Decimal reads ``1e6`` exactly (a float would round ``1e99`` and overflow on ``1e400``).
+        number = Decimal(text.strip())
+    except InvalidOperation:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if not number.is_finite() or number != number.to_integral_value():
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
+    if number < 1 or number > MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be from 1 to {MAX_COUNT:.0e}, got {text}")
+    return int(number)
+
+
+#: Seeds are what numpy's and torch's generators take: 0 to 2**32 - 1.
+MAX_SEED = 2**32 - 1
+
+
+def seed_int(text: str) -> int:
+    """argparse type: a seed, a whole number from 0 to :data:`MAX_SEED`."""
+    try:
+        number = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
-    if number != int(number):
-        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
-    if number < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {text}")
-    return int(number)
+    if not 0 <= number <= MAX_SEED:
+        raise argparse.ArgumentTypeError(f"a seed is from 0 to {MAX_SEED}, got {text}")
+    return number
+
+
+def positive_seconds(text: str) -> float:
+    """argparse type: a finite number of seconds above 0."""
+    try:
+        number = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(number) and number > 0):
+        raise argparse.ArgumentTypeError(f"must be a finite number above 0, got {text}")
+    return number
 
 
 class UserError(Exception):
@@ -73,7 +107,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     module = importlib.import_module(args._module)
     try:
         return int(module.run(args) or 0)
-    except (UserError, RewardError, FileNotFoundError, IsADirectoryError, PermissionError) as exc:
+    except (UserError, RewardError, OSError) as exc:
         print(f"iil-studio {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -82,4 +116,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    # ``python -m iil_studio.cli`` runs this file as ``__main__``; the subcommands import
+    # ``iil_studio.cli`` (for UserError), a second copy whose classes this one would not catch.
+    from iil_studio.cli import main as _main
+
+    sys.exit(_main())

@@ -75,10 +75,22 @@ def test_score_expression(data_csv):
         (["discover", "--quiet"], "DATA file or --demo"),
         (["discover", "DATA", "--ops", "add,frob", "--quiet"], "unknown operator"),
         (["show", "--expr", "max(s0)"], "max takes 2 arguments"),
+        (["show", "--expr", "+".join(["s0"] * 600)], "levels deep"),
+        (["train", "--steps", "1e400"], "must be from 1 to"),
+        (["train", "--steps", "2.5e0"], "is not a whole number"),
+        (["train", "--steps", "1e99"], "must be from 1 to"),
+        (["train", "--seed", "-1"], "a seed is from 0"),
+        (["train", "--discovery-seconds", "0"], "finite number above 0"),
+        (["train", "--session", "", "--steps", "100"], "is not allowed"),
+        (["bench", "--seeds", ","], "empty entry"),
+        (["bench", "--methods", "ppo,ppo"], "more than once"),
+        (["bench", "--out", "DATA/inside", "--envs", "InvertedPendulum-v5", "--methods", "ppo"], "Not a directory"),
+        (["discover", "DATA", "--budget-seconds", "nan", "--quiet"], "finite number above 0"),
+        (["discover", "DATA", "--iterations", "-5", "--quiet"], "must be from 1"),
     ],
 )
 def test_user_errors_are_one_line_and_exit_2(args, message, data_csv):
-    args = [str(data_csv) if a == "DATA" else a for a in args]
+    args = [str(data_csv) + a[4:] if a.startswith("DATA") else a for a in args]
     res = cli(*args)
     assert res.returncode == 2, (res.stdout, res.stderr)
     assert message in res.stderr

@@ -644,6 +644,18 @@ def test_session_folder_errors(tmp_path):
         Session.open("missing", tmp_path)
 
 
+def test_a_bare_session_name_is_looked_up_under_its_root_only(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    Session.create("twin", {"beta": 0.9}, tmp_path)  # ./twin, in the working directory
+    root = tmp_path / "sessions"
+    with pytest.raises(SessionError, match="no session"):
+        Session.open("twin", root)
+    Session.create("twin", {"beta": 0.3}, root)
+    assert Session.open("twin", root).config == {"beta": 0.3}
+    with pytest.raises(SessionError, match="not allowed"):
+        Session.create("abc\n", {}, root)
+
+
 def test_session_rejects_overwriting_a_reward_version(tmp_path):
     s = Session.create("v", {}, tmp_path)
     inputs = task_inputs(PENDULUM)

@@ -19,7 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
-from iil_studio.cli import UserError, positive_int
+from iil_studio.cli import UserError, positive_int, seed_int
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -28,7 +28,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "(a sparse variant trains and records in its dense base env)")
     p.add_argument("--steps", type=positive_int, default=None, metavar="N", help="teacher training steps (default: the task's)")
     p.add_argument("--transitions", type=positive_int, default=10_000, metavar="M", help="expert transitions M to record (default 10000)")
-    p.add_argument("--seed", type=int, default=0, metavar="S", help="seed of training and recording (default 0)")
+    p.add_argument("--seed", type=seed_int, default=0, metavar="S", help="seed of training and recording (default 0)")
     p.add_argument("--out", type=Path, default=Path("demonstrations"), metavar="DIR", help="output folder (default ./demonstrations)")
     p.add_argument("--eval-episodes", type=positive_int, default=10, metavar="E",
                    help="episodes of the teacher's return evaluation (default 10)")

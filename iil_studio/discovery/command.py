@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from iil_studio.cli import positive_int, positive_seconds, seed_int
 from iil_studio.discovery.dataset import CostDataset, load_dataset
 from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryResult, Progress
 from iil_studio.discovery.training_signal import FitMetrics
@@ -19,13 +20,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("data", nargs="?", help=".npz with obs, act, cost (or X, y), or .csv with a header (last column: cost)")
     p.add_argument("--demo", action="store_true",
                    help="instead of DATA: collect real Hopper-v5 states, plant a known reward on them and recover it")
-    p.add_argument("--budget-seconds", type=float, default=60.0, help="wall-clock budget (default 60)")
-    p.add_argument("--iterations", type=int, default=None, help="stop after this many iterations")
-    p.add_argument("--seed", type=int, default=0, help="random seed (runs are reproducible per seed)")
+    p.add_argument("--budget-seconds", type=positive_seconds, default=60.0, help="wall-clock budget (default 60)")
+    p.add_argument("--iterations", type=positive_int, default=None, help="stop after this many iterations")
+    p.add_argument("--seed", type=seed_int, default=0, help="random seed (runs are reproducible per seed)")
     p.add_argument("--out", type=Path, default=None, help="write the best reward tree here (reward JSON)")
     p.add_argument("--json", type=Path, default=None, dest="json_path", help="write metrics and history here")
     p.add_argument("--ops", default=None, help=f"comma-separated operator library (default: all {len(OPERATOR_NAMES)})")
-    p.add_argument("--max-length", type=int, default=None, help="longest flat or HI tree (default 40)")
+    p.add_argument("--max-length", type=positive_int, default=None, help="longest flat or HI tree (default 40)")
     mode = p.add_mutually_exclusive_group()
     mode.add_argument("--flat", dest="mode", action="store_const", const="flat", help="one generator")
     mode.add_argument("--hierarchical", dest="mode", action="store_const", const="hierarchical",

@@ -309,6 +309,8 @@ def _parse_json(raw: bytes) -> Any:
         raise RewardError(f"not UTF-8 text: byte 0x{raw[e.start]:02x} at offset {e.start} cannot be decoded") from None
     try:
         return json.loads(text, object_pairs_hook=_reject_duplicates, parse_constant=_reject_constant)
+    except RecursionError:
+        raise RewardError("the JSON nests too deeply to be a reward file") from None
     except json.JSONDecodeError as e:
         # Running out of text, inside a string or between tokens, is what a cut-off copy looks like.
         if e.pos >= len(text.rstrip()) or e.msg.startswith("Unterminated string"):

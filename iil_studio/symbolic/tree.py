@@ -129,6 +129,14 @@ def token_from_text(text: str) -> Token:
     return Const(value)
 
 
+#: Longest tree a reward may be (discovered trees have at most 40 tokens, a flattened
+#: hierarchical reward a few hundred): far longer ones are damage or a runaway edit, and
+#: the printers and the editor's node table grow with the square of the length.
+MAX_TOKENS = 2000
+#: Deepest nesting (the root is level 0): recursion in the printers stays far from Python's limit.
+MAX_DEPTH = 200
+
+
 @dataclass(frozen=True)
 class Tree:
     """An immutable expression tree stored as its pre-order token sequence.
@@ -143,13 +151,25 @@ class Tree:
         object.__setattr__(self, "tokens", toks)
         if not toks:
             raise RewardError("a tree needs at least one token")
+        if len(toks) > MAX_TOKENS:
+            raise RewardError(f"a tree of {len(toks)} tokens is longer than the {MAX_TOKENS} a reward may have")
         open_slots = 1
+        pending: list[int] = []  # arguments still to come of each open operator, innermost last
         for i, tok in enumerate(toks):
             if not isinstance(tok, (Op, Var, Const, Ref)):
                 raise RewardError(f"token {i} is not a reward-language token: {tok!r}")
             if open_slots == 0:
                 raise RewardError(f"extra tokens after a complete tree, starting at token {i} ({token_text(tok)})")
             open_slots += tok.arity - 1
+            if len(pending) > MAX_DEPTH:
+                raise RewardError(f"the tree nests more than {MAX_DEPTH} levels deep (at token {i})")
+            if pending:
+                pending[-1] -= 1
+            if tok.arity:
+                pending.append(tok.arity)
+            else:
+                while pending and pending[-1] == 0:
+                    pending.pop()
         if open_slots:
             raise RewardError(f"incomplete tree: {open_slots} argument(s) missing after the last token")
 

@@ -33,12 +33,13 @@ import argparse
 import json
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from iil_studio.cli import positive_int
+from iil_studio.cli import positive_int, positive_seconds, seed_int
 
 __all__ = ["add_arguments", "mean_curve", "run", "steps_to_reach", "summarise"]
 
@@ -228,9 +229,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--beta", type=float, default=d.beta, metavar="B", help=f"weight of the symbolic bonus (default {d.beta:g})")
     p.add_argument("--refit-every", type=positive_int, default=d.refit_every, metavar="H",
                    help=f"epochs between refits (default {d.refit_every})")
-    p.add_argument("--discovery-seconds", type=float, default=d.discovery_seconds, metavar="S",
+    p.add_argument("--discovery-seconds", type=positive_seconds, default=d.discovery_seconds, metavar="S",
                    help=f"first discovery budget (default {d.discovery_seconds:g})")
-    p.add_argument("--refit-seconds", type=float, default=d.refit_seconds, metavar="S",
+    p.add_argument("--refit-seconds", type=positive_seconds, default=d.refit_seconds, metavar="S",
                    help=f"refit discovery budget (default {d.refit_seconds:g})")
     p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical (methods with a tree)")
     p.add_argument("--normalize-reward", action="store_true",
@@ -255,6 +256,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("bench"), metavar="DIR", help="output folder (default ./bench)")
 
 
+def _grid_list(option: str, text: str, kind: Callable[[str], Any]) -> list[Any]:
+    """The entries of a comma-separated grid option: none empty, none twice (a seed run
+    twice would count as two seeds in the table)."""
+    from iil_studio.cli import UserError
+
+    items = [t.strip() for t in str(text).split(",")]
+    if not all(items):
+        raise UserError(f"{option} {text!r} has an empty entry; give comma-separated values")
+    try:
+        values = [kind(t) for t in items]
+    except (argparse.ArgumentTypeError, ValueError) as exc:
+        raise UserError(f"{option} {text!r}: {exc}") from None
+    twice = sorted({str(v) for v in values if values.count(v) > 1})
+    if twice:
+        raise UserError(f"{option} {text!r} names {', '.join(twice)} more than once")
+    return values
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the grid, then write the table, the curves and the JSON."""
     import torch
@@ -265,14 +284,9 @@ def run(args: argparse.Namespace) -> int:
 
     torch.set_num_threads(1)
     console = Console(stderr=True)
-    envs = [e for e in args.envs.split(",") if e]
-    methods = [m for m in args.methods.split(",") if m]
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s]
-    except ValueError:
-        from iil_studio.cli import UserError
-
-        raise UserError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    envs = _grid_list("--envs", args.envs, str)
+    methods = _grid_list("--methods", args.methods, str)
+    seeds = _grid_list("--seeds", args.seeds, seed_int)
     if args.ppo_reference is not None:
         _check_reference(args.ppo_reference, envs, methods)
     configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,

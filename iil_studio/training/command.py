@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from iil_studio.agent.algorithms import ALGORITHMS, METHODS
-from iil_studio.cli import positive_int
+from iil_studio.cli import positive_int, positive_seconds, seed_int
 
 __all__ = ["add_arguments", "run"]
 
@@ -32,16 +32,16 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--method", default=None, choices=list(METHODS), help=f"method (default {d.method})")
     p.add_argument("--steps", type=positive_int, default=None, metavar="N",
                    help=f"environment steps of agent training (default {d.steps}; 1e6 style allowed)")
-    p.add_argument("--seed", type=int, default=None, metavar="S", help="seed (default 0)")
+    p.add_argument("--seed", type=seed_int, default=None, metavar="S", help="seed (default 0)")
     p.add_argument("--algo", choices=list(ALGORITHMS), default=None, help="RL algorithm (default ppo)")
     p.add_argument("--n-envs", type=positive_int, default=None, metavar="K", help="environments stepped together (default 1)")
     p.add_argument("--beta", type=float, default=None, metavar="B",
                    help=f"weight of the symbolic bonus (default {d.beta:g})")
     p.add_argument("--refit-every", type=positive_int, default=None, metavar="H",
                    help=f"epochs between refits of the expert cost and the tree (default {d.refit_every})")
-    p.add_argument("--discovery-seconds", type=float, default=None, metavar="S",
+    p.add_argument("--discovery-seconds", type=positive_seconds, default=None, metavar="S",
                    help=f"budget of the first discovery (default {d.discovery_seconds:g})")
-    p.add_argument("--refit-seconds", type=float, default=None, metavar="S",
+    p.add_argument("--refit-seconds", type=positive_seconds, default=None, metavar="S",
                    help=f"budget of each refit's discovery (default {d.refit_seconds:g})")
     p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical")
     p.add_argument("--normalize-reward", action="store_true",
@@ -100,7 +100,8 @@ def open_or_create_session(args: argparse.Namespace, prefix: str,
     from iil_studio.training.session import Session
 
     given = config_from_args(args)
-    name = args.session or f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
+    # An empty name is a mistake, not a request for a new session.
+    name = args.session if args.session is not None else f"{prefix}-{datetime.now(UTC).strftime('%Y%m%d-%H%M%S')}"
     if Session.exists(name, args.sessions_dir):
         session = Session.open(name, args.sessions_dir)
         # A setting added since the session was made reads as it does on resume.

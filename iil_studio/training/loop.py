@@ -221,6 +221,11 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise TrainingError(f"{name} must be a non-negative number, got {v!r}")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
+            raise TrainingError(f"seed must be a whole number from 0 to {2**32 - 1}, got {self.seed!r}")
+        if METHODS[self.method].tree_source is not None and not (self.discovery_seconds > 0 and self.refit_seconds > 0):
+            raise TrainingError(f"method {self.method} searches for its tree: discovery_seconds and refit_seconds "
+                                f"must be above 0, got {self.discovery_seconds:g} and {self.refit_seconds:g}")
         if self.discovery_mode not in ("hierarchical", "flat"):
             raise TrainingError(f"discovery_mode must be 'hierarchical' or 'flat', got {self.discovery_mode!r}")
         if self.explanation_statistics not in ("running", "refit"):
@@ -1208,6 +1213,9 @@ class TrainingLoop:
                 # stored ones (the first discovery then starts from the newest of them).
                 loop._adopt_latest_version()
             session.check_metrics()
+            if new_budget and config.steps < loop.step:
+                raise TrainingError(f"session {session.name} has trained {loop.step} steps; a budget of "
+                                    f"{config.steps} would end it before where it is (nothing was changed)")
             if new_budget:
                 # Stored only once the checkpoint has loaded: a resume that fails changes nothing.
                 session.update(config=config.to_dict())

@@ -144,7 +144,7 @@ class Session:
     def check_name(name: str) -> str:
         """Return ``name`` if it is a valid session name (letters, digits, ``.``, ``_``,
         ``-``; at most 64; no path separators), else raise :class:`SessionError`."""
-        if not isinstance(name, str) or not _NAME.match(name):
+        if not isinstance(name, str) or not _NAME.fullmatch(name):
             raise SessionError(
                 f"session name {name!r} is not allowed: use up to 64 letters, digits, '.', '_' or '-', "
                 "starting with a letter or digit"
@@ -178,9 +178,12 @@ class Session:
 
     @classmethod
     def open(cls, name_or_folder: str | Path, root: str | Path = DEFAULT_ROOT) -> Session:
-        """Open an existing session by name (under ``root``) or by folder path."""
+        """Open an existing session by name (``root/name``) or by folder path (a path of
+        more than one part: ``sessions/x``, ``/abs/x``). A bare name is always looked up
+        under ``root``, never in the working directory, so that a folder of the same name
+        there cannot be trained into by mistake."""
         candidate = Path(name_or_folder)
-        folder = candidate if (candidate / "session.json").exists() or len(candidate.parts) > 1 else Path(root) / candidate
+        folder = candidate if len(candidate.parts) > 1 else Path(root) / cls.check_name(str(candidate))
         if not folder.is_dir():
             raise SessionError(f"no session at {folder}")
         data = _read_json(folder / "session.json", "session file")
