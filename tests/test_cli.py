@@ -118,3 +118,10 @@ def test_checkpoint_resume_and_warm_start(tmp_path, data_csv):
     (tmp_path / "bad.pt").write_text("not a state")
     res = cli("discover", str(data_csv), "--resume", str(tmp_path / "bad.pt"), *common)
     assert res.returncode == 2 and "not a readable discovery state" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    # The same width with other values is other data: the saved search is not passed off as a search of it.
+    other = tmp_path / "other.csv"
+    lines = data_csv.read_text().splitlines()
+    other.write_text("\n".join([lines[0], *lines[1:][::-1][:500]]) + "\n")
+    res = cli("discover", str(other), "--iterations", "1", "--resume", str(state), *common)
+    assert res.returncode == 2 and "saved on other data" in res.stderr, res.stderr

@@ -642,6 +642,11 @@ def test_session_folder_errors(tmp_path):
         Session.open("broken", tmp_path)
     with pytest.raises(SessionError, match="no session"):
         Session.open("missing", tmp_path)
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(SessionError, match="exists and is not a session"):
+        Session.create("afile", {}, tmp_path)
+    shutil.copytree(tmp_path / "one", tmp_path / "copy")
+    assert Session.open("copy", tmp_path).name == "copy"  # named by its folder, as the messages say
 
 
 def test_a_bare_session_name_is_looked_up_under_its_root_only(tmp_path, monkeypatch):

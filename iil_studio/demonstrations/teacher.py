@@ -279,7 +279,7 @@ def load_teacher(path: str | Path, env_id: str) -> Teacher:
     path = Path(path)
     base = get_task(env_id).base_env
     if not path.is_file():
-        raise DemonstrationError(f"{path}: no such teacher file")
+        raise DemonstrationError(f"{path}: {'is a folder, not a teacher file' if path.is_dir() else 'no such teacher file'}")
     try:
         model = PPO.load(path, device="cpu")
     except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, EOFError, OSError) as exc:

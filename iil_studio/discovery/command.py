@@ -87,7 +87,7 @@ def _run_with_progress(dataset: CostDataset, cfg: DiscoveryConfig, args: argpars
     if args.resume is not None:
         if warm is not None:
             raise RewardError("give either --warm-start or --resume, not both")
-        search = Discovery.load_state(args.resume, dataset)
+        search = Discovery.load_state(args.resume, dataset, same_data=True)
     else:
         search = Discovery(dataset, cfg, warm)
     start_elapsed = search.elapsed

@@ -108,6 +108,9 @@ def _names_or_default(names: object, q: int, where: str) -> InputSpace:
 
 def _load_npz(path: Path) -> CostDataset:
     where = str(path)
+    if path.is_file() and not zipfile.is_zipfile(path):
+        # np.load would try the file as a pickle and say so, which misleads.
+        raise DatasetError(f"{where}: not a readable .npz file (not a zip archive)")
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}

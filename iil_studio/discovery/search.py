@@ -12,11 +12,12 @@ as defaults), then :class:`Discovery` (one iteration = sample, evaluate, update)
 
 from __future__ import annotations
 
+import hashlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -714,6 +715,7 @@ class Discovery:
             "format": STATE_FORMAT,
             "version": STATE_VERSION,
             "config": self.cfg.as_dict(),
+            "data": _fingerprint(self.dataset),
             "iteration": self.iteration,
             "elapsed": self.elapsed,
             "best": reward_key(self.best),
@@ -738,19 +740,31 @@ class Discovery:
         tmp.replace(path)
 
     @classmethod
-    def load_state(cls, path: str | Path, dataset: CostDataset) -> Discovery:
-        """Rebuild a search saved by :meth:`save_state` on the same ``dataset``."""
+    def load_state(cls, path: str | Path, dataset: CostDataset, *, same_data: bool = False) -> Discovery:
+        """Rebuild a search saved by :meth:`save_state` on ``dataset``.
+
+        :param same_data: refuse a state saved on other data (``iil-studio discover
+            --resume``); the training loop resumes its search on a dataset rebuilt from the
+            policy buffer, which the next refit retargets anyway.
+        """
         p = Path(path)
         if not p.is_file():
             raise DiscoveryError(f"{p}: no such state file")
         try:
             state = torch.load(p, weights_only=True)
         except Exception as exc:  # torch raises many types for a damaged file
-            raise DiscoveryError(f"{p}: not a readable discovery state ({type(exc).__name__}: {exc})") from None
+            first = (str(exc).strip().splitlines() or [""])[0][:200]
+            raise DiscoveryError(f"{p}: not a readable discovery state ({type(exc).__name__}: {first})") from None
         if not isinstance(state, dict) or state.get("format") != STATE_FORMAT:
             raise DiscoveryError(f"{p}: not an iil-studio discovery state")
         if state.get("version") != STATE_VERSION:
             raise DiscoveryError(f"{p}: state version {state.get('version')} is not supported (this is {STATE_VERSION})")
+        saved_on = state.get("data")
+        if same_data and saved_on is not None and saved_on != _fingerprint(dataset):
+            raise DiscoveryError(
+                f"{p}: this search was saved on other data ({saved_on.get('rows')} rows of {saved_on.get('inputs')} "
+                f"inputs; this data has {dataset.X.shape[0]} of {dataset.q}, or the same size with other values); "
+                "resume it on the data it searched, or start a new search")
         cfg = DiscoveryConfig.from_dict(state["config"])
         self = cls(dataset, cfg)
         for name, lvl in self._levels().items():
@@ -775,6 +789,13 @@ class Discovery:
         return self
 
 
+def _fingerprint(dataset: CostDataset) -> dict[str, Any]:
+    """What identifies the data a search ran on: its size and a hash of its values."""
+    digest = hashlib.sha256(np.ascontiguousarray(dataset.X).tobytes())
+    digest.update(np.ascontiguousarray(dataset.cost).tobytes())
+    return {"rows": int(dataset.X.shape[0]), "inputs": int(dataset.q), "sha256": digest.hexdigest()}
+
+
 def discover(
     dataset: CostDataset,
     config: DiscoveryConfig | None = None,
@@ -796,7 +817,7 @@ def discover(
     if not isinstance(dataset, CostDataset):
         raise DatasetError(f"discover needs a CostDataset, got {type(dataset).__name__}")
     if resume is not None:
-        search = resume if isinstance(resume, Discovery) else Discovery.load_state(resume, dataset)
+        search = resume if isinstance(resume, Discovery) else Discovery.load_state(resume, dataset, same_data=True)
         if warm_start is not None:
             raise DiscoveryError("give either warm_start or resume, not both")
     else:

@@ -160,8 +160,10 @@ class Session:
         :param root: the folder that holds sessions.
         """
         folder = Path(root) / cls.check_name(name)
-        if folder.exists():
+        if (folder / "session.json").is_file():
             raise SessionError(f"session {folder} already exists; resume it or choose another name")
+        if folder.exists():
+            raise SessionError(f"{folder} exists and is not a session (no session.json); choose another name")
         data = {
             "format": SESSION_FORMAT, "schema_version": _SCHEMA_VERSION, "name": name,
             "created_at": utc_now(), "recording_id": str(uuid.uuid4()), "config": dict(config),
@@ -213,8 +215,8 @@ class Session:
 
     @property
     def name(self) -> str:
-        """The session's name."""
-        return str(self.data["name"])
+        """The session's name: its folder's (a copied or renamed session is named as it is now)."""
+        return self.folder.name
 
     @property
     def config(self) -> dict[str, Any]:
