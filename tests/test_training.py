@@ -343,6 +343,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_without_repeating_epochs(tmp_p
     set_aside = [json.loads(line)["step"] for line in (crashed / "metrics-discarded.jsonl").read_text().splitlines()]
     assert set_aside == [1024, 1280]
     assert session.events()[-1]["kind"] == "resume" and session.events()[-1]["discarded_metrics"] == 2
+    assert session.events()[-1]["versions_after_checkpoint"] == []  # ppo stores no versions
     assert resumed.run() == "done"
     steps = [r["step"] for r in session.metrics()]
     assert steps == sorted(set(steps)) and steps[-1] >= 2048
@@ -406,6 +407,7 @@ def test_swap_mid_run_takes_effect_and_nonfinite_tree_is_guarded(tmp_path):
     assert swapped_at == sent[0]  # carried out before the next step
     later = [m.values for m in log.of(Metrics) if m.step > swapped_at]
     assert later and all(v["reward_version"] == versions[-1].version for v in later)
+
     wrapper = loop.reward_wrappers[0]
     assert wrapper.version == versions[-1].version
     assert wrapper.nonfinite_values > 0  # the tree really produced non-finite values...
@@ -413,6 +415,25 @@ def test_swap_mid_run_takes_effect_and_nonfinite_tree_is_guarded(tmp_path):
     assert np.all(np.isfinite(rewards))  # ...and the agent never saw one
     stored = session.reward_versions()[-1]
     assert stored.source == "edit" and stored.metadata["author"] == "tester" and stored.metadata["note"] == "explodes"
+
+
+def test_an_epoch_split_by_a_swap_names_both_versions(tmp_path):
+    cfg = fast_config(method="iil-r", steps=1024, refit_every=100)
+    loop = TrainingLoop(cfg, Session.create("split", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    edit = parse("pole_angle * 0.5", task_inputs(PENDULUM))
+
+    def swap_mid_epoch() -> None:
+        while loop.step < 300:  # inside the epoch of steps 257-512
+            threading.Event().wait(0.001)
+        loop.send(SwapReward(edit))
+
+    threading.Thread(target=swap_mid_epoch, daemon=True).start()
+    assert loop.run() == "done"
+    swapped_at = log.of(NewRewardVersion)[-1].step
+    assert 256 < swapped_at < 512
+    rows = {m.step: m.values["reward_versions"] for m in log.of(Metrics)}
+    assert rows[256] == [1] and rows[512] == [1, 2] and rows[768] == [2]
 
 
 def test_bad_swap_is_refused_and_changes_nothing(tmp_path):

@@ -498,6 +498,7 @@ class _Callback(BaseCallback):
             ep = info.get("episode")
             if ep is not None:
                 loop._episode_returns.append(float(ep["r"]))
+        loop._epoch_versions.add(loop.version)  # the version that paid this step's bonus
         return loop._between_steps()
 
     def _on_rollout_end(self) -> None:
@@ -532,6 +533,7 @@ class TrainingLoop:
         self.dataset = None
         self.discovery: Discovery | None = None
         self._episode_returns: list[float] = []
+        self._epoch_versions: set[int] = set()
         self._epoch = 0
         self._next_refit = 0
         self._next_metrics = 0
@@ -1032,7 +1034,10 @@ class TrainingLoop:
         elapsed = time.perf_counter() - self._epoch_t0
         episodes = [r for rec in self.recorders for r in rec.episode_summaries()]
         values: dict[str, Any] = {
+            # The version in force at the epoch's end, and every version that paid a bonus in
+            # it (a swap mid-epoch splits its steps between two).
             "step": step, "epoch": self._epoch, "reward_version": self.version,
+            "reward_versions": sorted(self._epoch_versions or {self.version}),
             "fps": (step - self._epoch_step0) / elapsed if elapsed > 0 else None,
             "episodes": sum(rec.episodes for rec in self.recorders),
         }
@@ -1048,6 +1053,7 @@ class TrainingLoop:
             values["bonus_std"] = self.reward_wrappers[0].bonus_std
             values["guarded_rewards"] = sum(w.guarded_rewards for w in self.reward_wrappers)
         values.update(extra)
+        self._epoch_versions = set()
         if self.session is not None:
             self.session.append_metrics(values)
         if self._recording is not None:
@@ -1221,8 +1227,13 @@ class TrainingLoop:
                 session.update(config=config.to_dict())
             # Epochs logged after that checkpoint by a process that then died are trained again.
             discarded = session.discard_metrics_after(loop.step)
-            if discarded:
-                session.append_event("resume", step=loop.step, discarded_metrics=discarded)
+            # Versions stored after the checkpoint stay (an edit must not be lost), the newest
+            # in force; the event says which, since their ``step`` lies past where training resumes.
+            later = [v.version for v in session.reward_versions()
+                     if isinstance(v.metadata.get("step"), int) and v.metadata["step"] > loop.step]
+            if discarded or later:
+                session.append_event("resume", step=loop.step, discarded_metrics=discarded,
+                                     versions_after_checkpoint=later)
         except BaseException:
             session.release()
             raise
