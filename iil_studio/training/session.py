@@ -16,8 +16,12 @@ A session is a folder ``sessions/NAME/``::
 
 Files are only ever added, or replaced atomically (the checkpoint folder is written beside
 the old one and swapped in), so a crash or Ctrl-C at any moment leaves the last complete
-state readable. Opening a folder that is not a session, or one written by a newer iIL
-Studio, is refused with a message naming the file.
+state readable: a crash inside the swap is recovered from the previous checkpoint
+(:meth:`Session.recover_checkpoint`), and a line torn by a killed process is left on a line
+of its own, which readers skip. One process writes a session at a time: training holds an
+exclusive lock on ``.lock`` (:meth:`Session.acquire`), so a second ``train`` or ``serve``
+of the same session is refused before it writes anything. Opening a folder that is not a
+session, or one written by a newer iIL Studio, is refused with a message naming the file.
 """
 
 from __future__ import annotations
