@@ -303,6 +303,26 @@ def test_one_process_at_a_time_writes_a_session(trained, tmp_path):
     loop.session.release()
 
 
+def test_the_studio_training_process_of_a_session_in_use_reports_the_refusal(tmp_path):
+    from iil_studio.studio.channel import TrainingProcess
+
+    cfg = fast_config(method="ppo", steps=256)
+    session = Session.create("held", cfg.to_dict(), tmp_path)
+    session.acquire()  # a `train` of it is running
+    before = _files(session.folder)
+    process = TrainingProcess(session.folder, warm_kernels=False)
+    process.start()
+    for _ in range(1200):  # up to two minutes
+        if not process.alive:
+            break
+        list(process.poll(timeout=0.1))  # a child's exit waits for its queued events to be read
+    list(process.poll(timeout=5))
+    assert process.exited is not None and process.exited.reason == "error"
+    assert "in use by another process" in process.exited.detail
+    assert _files(session.folder) == before
+    session.release()
+
+
 def test_damaged_log_lines_and_version_files_are_named_or_set_aside(tmp_path):
     s = Session.create("logs", fast_config().to_dict(), tmp_path)
     s.append_metrics({"step": 256, "task_return": 1.0})
