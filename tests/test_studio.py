@@ -189,6 +189,9 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     assert stored[-1].version == v1 and stored[-1].source == "edit" and stored[-1].metadata["author"] == "ana"
     # Now a constant edit on the tree just applied.
     _select_node(page, r"0\.5")
+    _fill(page, "Constant", "not a number")
+    _click(page, "Set constant")
+    page.wait_for_selector("text=is not a number", timeout=10_000)
     _fill(page, "Constant", "0.75")
     _click(page, "Set constant")
     page.wait_for_selector("[data-testid=preview]", timeout=10_000)
@@ -216,6 +219,13 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     stored = _stored(session)
     assert stored[-1].version == v3 and stored[-1].source == "undo"
     assert stored[-1].reward == next(s.reward for s in stored if s.version == v1)
+    # Every page shares the name box; a version is stored under the clicking page's name.
+    _tab(other, "Edit")
+    _fill(other, "Your name", "bo")
+    _click(page, "Redo")
+    v4 = _wait_version(page, v3 + 1)
+    stored = _stored(session)
+    assert stored[-1].version == v4 and stored[-1].source == "redo" and stored[-1].metadata["author"] == "ana"
     page.close()
     other.close()
 

@@ -323,6 +323,25 @@ def test_the_studio_training_process_of_a_session_in_use_reports_the_refusal(tmp
     session.release()
 
 
+def test_a_killed_training_process_is_reported_to_the_studio(tmp_path):
+    from iil_studio.studio.channel import TrainingProcess
+
+    cfg = fast_config(method="iil-r", warmup_steps=1_000_000)
+    session = Session.create("killed", cfg.to_dict(), tmp_path)
+    process = TrainingProcess(session.folder, warm_kernels=False)
+    process.start()
+    seen = []
+    for _ in range(600):  # until it is in its warm-up, at most a minute
+        seen += list(process.poll(timeout=0.1))
+        if any(isinstance(e, StageChanged) and e.stage == "expert cost" for e in seen):
+            break
+    process.process.kill()
+    process.process.join(30)
+    seen += list(process.poll(timeout=1))
+    assert process.exited is not None and process.exited.reason == "error"
+    assert "died (exit code -9)" in process.exited.detail
+
+
 def test_damaged_log_lines_and_version_files_are_named_or_set_aside(tmp_path):
     s = Session.create("logs", fast_config().to_dict(), tmp_path)
     s.append_metrics({"step": 256, "task_return": 1.0})
@@ -486,6 +505,8 @@ def test_swaps_that_cannot_be_stored_are_refused_and_training_goes_on(tmp_path):
                                  locked=("tree/root.1",)))
             loop.send(SwapReward(good, edits=("not a record",)))
             loop.send(SwapReward(good, author=b"bytes"))
+            loop.send(SwapReward(good, author="x" * 201))
+            loop.send(SwapReward(good, base_version=1))  # made on version 1; the huge tree is 2 now
         if isinstance(event, Metrics) and event.step == 512:
             # Another writer takes the next version number first.
             clash["path"] = session.save_reward_version(loop.version + 1, good, inputs, "file")
@@ -498,9 +519,10 @@ def test_swaps_that_cannot_be_stored_are_refused_and_training_goes_on(tmp_path):
     assert [v.reward for v in versions[1:]] == [huge]
     assert versions[1].fit["RMSE"] is None and session.reward_versions()[1].metadata["fit"]["RMSE"] is None
     failed = [e.message for e in log.of(CommandFailed)]
-    assert len(failed) == 4, failed
+    assert len(failed) == 6, failed
     assert "JSON" in failed[0] and "edit record must be a mapping" in failed[1] and "author must be text" in failed[2]
-    assert "already exists" in failed[3]
+    assert "at most 200" in failed[3] and "made on version 1, but version 2 is in force" in failed[4]
+    assert "already exists" in failed[5]
     assert loop.locks == [] and loop.version == 2
     assert clash["path"].read_bytes() == clash["bytes"]
     assert json.loads((session.folder / "session.json").read_text())["status"] == "done"

@@ -24,6 +24,7 @@ which several people therefore use like a shared document. The page has:
 from __future__ import annotations
 
 import html
+import math
 import threading
 import time
 from collections.abc import Callable
@@ -106,6 +107,17 @@ def latex_svg(latex: str, fontsize: int = 13) -> str:
     return svg[svg.index("<svg"):]
 
 
+def _constant(text: str) -> float:
+    """The number typed in the Constant box; a clear error for anything else."""
+    try:
+        value = float(str(text).strip())
+    except ValueError:
+        raise RewardError(f"{str(text)[:40]!r} is not a number (write e.g. 0.5, -2 or 1e-4)") from None
+    if not math.isfinite(value):
+        raise RewardError(f"a constant must be a finite number, got {str(text)[:40]!r}")
+    return value
+
+
 def error_html(message: str, text: str = "", position: int | None = None) -> str:
     """An inline error: the message, and the text with a caret under ``position``."""
     out = f'<div class="iil-error"><b>Error:</b> {html.escape(message)}'
@@ -159,6 +171,8 @@ class Studio:
         self.pending: Reward | None = None
         self.pending_records: list[dict[str, Any]] = []
         self.locks: set[str] = set()
+        #: Each open page's name, by viser client id (see :meth:`_note_author`).
+        self._authors: dict[int, str] = {}
         self.undo_stack: list[Reward] = [v.reward for v in self.versions[:-1]]
         self.redo_stack: list[Reward] = []
         self.applied_at: dict[int, float] = {}
@@ -253,7 +267,8 @@ class Studio:
         self.h_author = gui.add_text("Your name", "", hint="stored with every edit you apply")
         self.h_node = gui.add_dropdown("Node", ["(no tree yet)"])
         self.h_node_info = gui.add_markdown("")
-        self.h_const = gui.add_number("Constant", 0.0, step=0.01)
+        # A text box, not a number input: viser's rounds to its step and mangles 1e-4.
+        self.h_const = gui.add_text("Constant", "0.0", hint="a finite number, e.g. 0.5, -2, 1e-4")
         self.h_set_const = gui.add_button("Set constant")
         self.h_lock = gui.add_checkbox("Lock this constant in refits", False)
         self.h_op = gui.add_dropdown("Operator", ["-"])
@@ -273,17 +288,33 @@ class Studio:
         self.h_discard = gui.add_button("Discard", disabled=True)
         self.h_undo = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP)
         self.h_redo = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, disabled=True)
+        self.h_author.on_update(self._note_author)
         self.h_node.on_update(lambda _: self._on_select())
-        self.h_set_const.on_click(lambda _: self._edit("set_constant"))
-        self.h_set_op.on_click(lambda _: self._edit("change_operator"))
-        self.h_replace.on_click(lambda _: self._edit("replace_subtree"))
-        self.h_prune.on_click(lambda _: self._edit("prune"))
-        self.h_wrap.on_click(lambda _: self._edit("wrap"))
+        self.h_set_const.on_click(lambda e: self._edit("set_constant", e))
+        self.h_set_op.on_click(lambda e: self._edit("change_operator", e))
+        self.h_replace.on_click(lambda e: self._edit("replace_subtree", e))
+        self.h_prune.on_click(lambda e: self._edit("prune", e))
+        self.h_wrap.on_click(lambda e: self._edit("wrap", e))
         self.h_lock.on_update(lambda _: self._on_lock())
-        self.h_apply.on_click(lambda _: self.apply())
+        self.h_apply.on_click(self.apply)
         self.h_discard.on_click(lambda _: self.discard())
-        self.h_undo.on_click(lambda _: self.undo())
-        self.h_redo.on_click(lambda _: self.redo())
+        self.h_undo.on_click(self.undo)
+        self.h_redo.on_click(self.redo)
+
+    def _note_author(self, event: Any) -> None:
+        # The editor's widgets are shared by every open page, the name box too: each page's
+        # own name is kept from its own typing, so that an edit is stored under the name of
+        # whoever clicked, not of whoever typed last.
+        if getattr(event, "client_id", None) is not None:
+            self._authors[event.client_id] = str(self.h_author.value).strip()
+
+    def _author(self, event: Any = None) -> str:
+        """The name of the page that sent ``event`` (a page that never typed one: none);
+        without an event (called from Python), the name box's."""
+        client_id = getattr(event, "client_id", None)
+        if client_id is None:
+            return self.h_author.value.strip()
+        return self._authors.get(client_id, "")
 
     # -- events from training ----------------------------------------------------------------
 
@@ -355,8 +386,18 @@ class Studio:
             self.refit_notice = (f"The refit started from your edited version {previous.version} and changed: "
                                  f"{event.changes or 'nothing'}." + (f" ({info.note})" if info.note else ""))
         self._load_dataset()
+        if self.pending is not None:
+            # Training moved on under the edit: it cannot be applied to a tree it was not made on.
+            self.h_error.content = error_html(
+                f"training installed version {event.version} ({event.source}) while your edit was pending; "
+                "the edit was discarded, since it was made on the tree before: make it again on this one")
+        selected = self.h_node.value
         self.pending, self.pending_records = None, []
         self._refresh_all()
+        self._preview()
+        if previous is not None and selected not in self.h_node.options and not self.h_error.content:
+            self.h_error.content = error_html(
+                f"the node you had selected ({selected}) is not in version {event.version}; select a node again")
 
     def _episode_options(self) -> None:
         names = [p.stem for p in self.session.rollout_paths()[-200:]]
@@ -599,7 +640,7 @@ class Studio:
             self.h_const.visible = self.h_set_const.visible = self.h_lock.visible = is_const
             if is_const:
                 node = edits.get_tree(reward, entry.target).subtree(parse_path(entry.path))
-                self.h_const.value = float(node.tokens[0].value)
+                self.h_const.value = repr(float(node.tokens[0].value))
                 self.h_lock.value = f"{entry.target}/{entry.path}" in self.locks
             ops = []
             if entry.kind == "op":
@@ -620,18 +661,18 @@ class Studio:
         key = f"{entry.target}/{entry.path}"
         (self.locks.add if self.h_lock.value else self.locks.discard)(key)
 
-    def _edit(self, kind: str) -> None:
+    def _edit(self, kind: str, event: Any = None) -> None:
         """Make an edit of the selected node into the pending reward and preview it."""
         with self.lock:
             entry = self._selected()
             base = self.pending if self.pending is not None else self.reward
             if entry is None or base is None:
                 return
-            author = self.h_author.value.strip()
+            author = self._author(event)
             text = ""
             try:
                 if kind == "set_constant":
-                    result = edits.set_constant(base, entry.target, entry.path, float(self.h_const.value),
+                    result = edits.set_constant(base, entry.target, entry.path, _constant(self.h_const.value),
                                                 inputs=self.inputs, author=author)
                 elif kind == "change_operator":
                     result = edits.change_operator(base, entry.target, entry.path, self.h_op.value,
@@ -700,14 +741,17 @@ class Studio:
         self.process.send(command)
         return True
 
-    def apply(self) -> None:
-        """Send the pending edit to training as the next reward version."""
+    def apply(self, event: Any = None) -> None:
+        """Send the pending edit to training as the next reward version.
+
+        :param event: the click that asked for it; its page's name is the author.
+        """
         with self.lock:
             if self.pending is None:
                 return
             locks = tuple(k for k in sorted(self.locks) if self._is_const(self.pending, k))
-            command = SwapReward(self.pending, "edit", self.h_author.value.strip(), "", tuple(self.pending_records),
-                                 locks)
+            command = SwapReward(self.pending, "edit", self._author(event), "", tuple(self.pending_records), locks,
+                                 base_version=self.version)
             if self._send(command):
                 self.applied_at[self.version + 1] = time.perf_counter()
 
@@ -719,20 +763,21 @@ class Studio:
             self._refresh_node_list()
             self._refresh_tree()
 
-    def undo(self) -> None:
+    def undo(self, event: Any = None) -> None:
         """Put the previous version back in force (as a new version, source ``undo``)."""
         with self.lock:
             if not self.undo_stack:
                 return
-            self._send(SwapReward(self.undo_stack[-1], "undo", self.h_author.value.strip(),
-                                  f"undo of version {self.version}"))
+            self._send(SwapReward(self.undo_stack[-1], "undo", self._author(event), f"undo of version {self.version}",
+                                  base_version=self.version))
 
-    def redo(self) -> None:
+    def redo(self, event: Any = None) -> None:
         """Put the last undone version back in force (source ``redo``)."""
         with self.lock:
             if not self.redo_stack:
                 return
-            self._send(SwapReward(self.redo_stack[-1], "redo", self.h_author.value.strip(), "redo"))
+            self._send(SwapReward(self.redo_stack[-1], "redo", self._author(event), "redo",
+                                  base_version=self.version))
 
     @staticmethod
     def _is_const(reward: Reward, key: str) -> bool:

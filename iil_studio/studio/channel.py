@@ -152,6 +152,13 @@ class TrainingProcess:
             try:
                 event = self.events.get(timeout=wait) if wait else self.events.get_nowait()
             except queue.Empty:
+                code = self.process.exitcode
+                if self.exited is None and code is not None:
+                    # Killed (SIGKILL, out of memory) before it could say why: the queue is
+                    # empty for good, and the page must not go on showing a live stage.
+                    self.exited = ProcessExited("error", f"the training process died (exit code {code}) "
+                                                         "without reporting why")
+                    yield self.exited
                 return
             wait = None
             if isinstance(event, ProcessExited):

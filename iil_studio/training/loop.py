@@ -432,6 +432,9 @@ class SwapReward:
     :param note: free text stored with it.
     :param edits: edit records (``EditRecord.to_dict()``) that produced it.
     :param locked: constants the person locked (refits keep them), as ``"target/path"`` keys (``"hi/root.1"``).
+    :param base_version: the version the edit was made on; if another is in force when the
+        command arrives (a refit came first), the swap is refused rather than silently
+        undoing that version. ``None``: swap whatever is in force.
     """
 
     reward: Reward
@@ -440,15 +443,18 @@ class SwapReward:
     note: str = ""
     edits: tuple[dict[str, Any], ...] = ()
     locked: tuple[str, ...] = ()
+    base_version: int | None = None
 
 
 def _swap_metadata(command: SwapReward) -> dict[str, Any]:
     """The provenance a swap stores with its version, checked: strings for source, author and
     note, JSON objects for edits, nothing that JSON cannot hold (NaN, bytes)."""
-    for name in ("source", "author", "note"):
+    for name, longest in (("source", 40), ("author", 200), ("note", 10_000)):
         value = getattr(command, name)
         if not isinstance(value, str):
             raise RewardError(f"a swap's {name} must be text, got {type(value).__name__}")
+        if len(value) > longest:
+            raise RewardError(f"a swap's {name} is {len(value):,} characters long; at most {longest:,} are kept")
     edits = []
     for e in command.edits:
         if not isinstance(e, Mapping):
@@ -683,6 +689,9 @@ class TrainingLoop:
             # Everything that can refuse the swap runs before anything changes; the version
             # file is written first in ``_install``, so a refusal there changes nothing either.
             try:
+                if command.base_version is not None and command.base_version != self.version:
+                    raise RewardError(f"the edit was made on version {command.base_version}, but version "
+                                      f"{self.version} is in force now; make it again on the new tree")
                 reward = validate_reward(command.reward, self.inputs.size)
                 locks = self._parse_locks(reward, command.locked)
                 metadata = _swap_metadata(command)
