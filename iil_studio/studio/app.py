@@ -171,6 +171,7 @@ class Studio:
         self.pending: Reward | None = None
         self.pending_records: list[dict[str, Any]] = []
         self.locks: set[str] = set()
+        self._pause_notice = ""
         #: Each open page's name, by viser client id (see :meth:`_note_author`).
         self._authors: dict[int, str] = {}
         self.undo_stack: list[Reward] = [v.reward for v in self.versions[:-1]]
@@ -240,7 +241,9 @@ class Studio:
         with gui.add_folder("Training control", expand_by_default=True):
             self.h_pause = gui.add_button("Pause training", icon=viser.Icon.PLAYER_PAUSE)
             self.h_resume = gui.add_button("Resume training", icon=viser.Icon.PLAYER_PLAY, visible=False)
-        self.h_pause.on_click(lambda _: self._send(Pause()))
+            # What training refused or why it ended, whichever tab is open.
+            self.h_alert = gui.add_html("")
+        self.h_pause.on_click(lambda _: self._pause())
         self.h_resume.on_click(lambda _: self._send(Resume()))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Training", viser.Icon.CHART_LINE):
@@ -334,6 +337,8 @@ class Studio:
         with self.lock:
             if isinstance(event, StageChanged):
                 self.stage, self.stage_message, self.progress = event.stage, event.message, event.progress
+                if event.stage == "paused" and self.h_alert.content == self._pause_notice:
+                    self.h_alert.content = ""
                 self.step = max(self.step, event.step)
                 self._refresh_status()
             elif isinstance(event, Metrics):
@@ -346,7 +351,7 @@ class Studio:
             elif isinstance(event, RolloutSnapshot):
                 self._show_rollout(event.rollout)
             elif isinstance(event, CommandFailed):
-                self.h_error.content = error_html(f"training refused the {event.command}: {event.message}")
+                self._alert(f"training refused the {event.command}: {event.message}")
             elif isinstance(event, CheckpointSaved):
                 pass
             elif isinstance(event, Finished):
@@ -356,7 +361,7 @@ class Studio:
                 self.finished = self.finished or event.reason
                 if event.reason == "error":
                     self.failures.append(event.detail)
-                    self.h_error.content = error_html("the training process failed: " + event.detail.splitlines()[0])
+                    self._alert("the training process failed: " + event.detail.splitlines()[0])
                 self._refresh_status()
         for fn in list(self.listeners):
             fn(event)
@@ -734,9 +739,18 @@ class Studio:
         self.h_hist.figure = hist
         self.h_scatter.visible = self.h_hist.visible = True
 
+    def _alert(self, message: str) -> None:
+        self.h_error.content = self.h_alert.content = error_html(message)
+
+    def _pause(self) -> None:
+        if self._send(Pause()) and self.stage in ("expert cost", "discovery"):
+            # Stages 1 and 2 run to their end; the pause waits for the agent stage.
+            self._pause_notice = error_html(f"pause requested: it takes effect when the {self.stage} stage ends")
+            self.h_alert.content = self._pause_notice
+
     def _send(self, command: Any) -> bool:
         if self.process is None or not self.process.alive:
-            self.h_error.content = error_html("training is not running; nothing can be sent to it")
+            self._alert("training is not running; nothing can be sent to it")
             return False
         self.process.send(command)
         return True

@@ -54,7 +54,10 @@ def run(args: argparse.Namespace) -> int:
     finally:
         # A second Ctrl-C must not cut the checkpoint short: shutting down ignores it.
         signal.signal(signal.SIGINT, signal.SIG_IGN)
-        print("stopping training (writing a checkpoint) ...", flush=True)
+        if process is not None and process.alive:
+            print("stopping training (writing a checkpoint) ...", flush=True)
+        elif process is not None:
+            print("training had already ended" + (f" ({process.exited.reason})" if process.exited else ""), flush=True)
         try:
             if process is not None:
                 studio.close_training(process)
