@@ -185,6 +185,8 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     page.wait_for_selector("[data-testid=preview]", timeout=10_000)
     _click(page, "Apply")
     v1 = _wait_version(page, start + 1)
+    time.sleep(0.5)
+    assert "was pending" not in page.content()  # the page's own Apply is no news to it
     stored = _stored(session)
     assert stored[-1].version == v1 and stored[-1].source == "edit" and stored[-1].metadata["author"] == "ana"
     # Now a constant edit on the tree just applied.

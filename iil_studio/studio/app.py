@@ -172,6 +172,7 @@ class Studio:
         self.pending_records: list[dict[str, Any]] = []
         self.locks: set[str] = set()
         self._pause_notice = ""
+        self._applied: Reward | None = None  # what the last Apply sent, until its version arrives
         #: Each open page's name, by viser client id (see :meth:`_note_author`).
         self._authors: dict[int, str] = {}
         self.undo_stack: list[Reward] = [v.reward for v in self.versions[:-1]]
@@ -391,7 +392,11 @@ class Studio:
             self.refit_notice = (f"The refit started from your edited version {previous.version} and changed: "
                                  f"{event.changes or 'nothing'}." + (f" ({info.note})" if info.note else ""))
         self._load_dataset()
-        if self.pending is not None:
+        # The version that an Apply on this page asked for is no news; any other arrived under
+        # the page's pending edit and selection.
+        ours = self._applied is not None and event.reward == self._applied
+        self._applied = None
+        if self.pending is not None and not ours:
             # Training moved on under the edit: it cannot be applied to a tree it was not made on.
             self.h_error.content = error_html(
                 f"training installed version {event.version} ({event.source}) while your edit was pending; "
@@ -400,7 +405,7 @@ class Studio:
         self.pending, self.pending_records = None, []
         self._refresh_all()
         self._preview()
-        if previous is not None and selected not in self.h_node.options and not self.h_error.content:
+        if previous is not None and not ours and selected not in self.h_node.options and not self.h_error.content:
             self.h_error.content = error_html(
                 f"the node you had selected ({selected}) is not in version {event.version}; select a node again")
 
@@ -768,6 +773,7 @@ class Studio:
                                  base_version=self.version)
             if self._send(command):
                 self.applied_at[self.version + 1] = time.perf_counter()
+                self._applied = self.pending
 
     def discard(self) -> None:
         """Drop the pending edit."""

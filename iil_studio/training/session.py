@@ -140,7 +140,8 @@ class Session:
             os.close(fd)
 
     def __del__(self) -> None:
-        self.release()
+        with contextlib.suppress(Exception):  # at interpreter exit the modules may be gone
+            self.release()
 
     # -- creating and opening --------------------------------------------------------------
 
