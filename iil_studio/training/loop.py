@@ -260,7 +260,10 @@ class TrainConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise TrainingError(f"unknown training setting(s): {', '.join(unknown)}")
-        return cls(**{"bonus_statistics": "running", **data})
+        try:
+            return cls(**{"bonus_statistics": "running", **data})
+        except (TypeError, ValueError) as exc:  # a value of the wrong kind ("steps": "lots")
+            raise TrainingError(f"invalid training settings ({exc})") from None
 
     def outcome_settings(self) -> dict[str, Any]:
         """:meth:`to_dict` less the settings this run's method never reads (PPO has no
@@ -1207,14 +1210,10 @@ class TrainingLoop:
         """
         session.acquire()  # before anything is read: another process may be writing it
         try:
-            try:
-                config = TrainConfig.from_dict(session.config)
-                new_budget = steps is not None and steps != config.steps
-                if new_budget:
-                    config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
-            except (TypeError, ValueError) as exc:
-                raise TrainingError(f"session {session.name}: the training config in session.json is invalid "
-                                    f"({exc})") from None
+            config = TrainConfig.from_dict(session.config)
+            new_budget = steps is not None and steps != config.steps
+            if new_budget:
+                config = TrainConfig.from_dict({**config.to_dict(), "steps": int(steps)})
             loop = cls(config, session)
             session.recover_checkpoint()
             if session.has_checkpoint():
