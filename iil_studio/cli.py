@@ -12,9 +12,11 @@ from __future__ import annotations
 import argparse
 import importlib
 import math
+import os
 import sys
 from collections.abc import Sequence
 from decimal import Decimal, InvalidOperation
+from pathlib import Path
 
 from iil_studio import __version__
 
@@ -78,6 +80,29 @@ def positive_seconds(text: str) -> float:
 
 class UserError(Exception):
     """An error caused by the user's input; printed without a traceback, exit code 2."""
+
+
+def check_output(path: Path, option: str, *, folder: bool = False) -> None:
+    """Refuse, before a long job starts, an output path that the job could not write when
+    it ends (its search or training would be lost): ``path`` must be a folder (``folder``)
+    or a file that is not a folder, and the nearest part of it that exists must be a
+    folder this process can write into. Nothing is created.
+
+    :raises UserError: naming ``option`` and the part of the path that is in the way.
+    """
+    if path.exists():
+        if folder != path.is_dir():
+            raise UserError(f"{option} {path} is {'a file' if folder else 'a folder'}, expected "
+                            f"{'a folder' if folder else 'a file'}")
+        target = path if folder else path.parent
+    else:
+        target = path.parent
+    while not target.exists() and target != target.parent:
+        target = target.parent
+    if not target.is_dir():
+        raise UserError(f"{option} {path} cannot be written: {target} is a file, not a folder")
+    if not os.access(target, os.W_OK | os.X_OK):
+        raise UserError(f"{option} {path} cannot be written: no permission to write in {target}")
 
 
 def build_parser() -> argparse.ArgumentParser:

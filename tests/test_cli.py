@@ -87,6 +87,11 @@ def test_score_expression(data_csv):
         (["bench", "--out", "DATA/inside", "--envs", "InvertedPendulum-v5", "--methods", "ppo"], "Not a directory"),
         (["discover", "DATA", "--budget-seconds", "nan", "--quiet"], "finite number above 0"),
         (["discover", "DATA", "--iterations", "-5", "--quiet"], "must be from 1"),
+        # Refused before the search or the teacher's recording, whose result they would lose.
+        (["discover", "DATA", "--checkpoint", "DATA/state.pt", "--quiet"], "is a file, not a folder"),
+        (["discover", "DATA", "--out", "DATA", "--json", "DATA/x/m.json", "--quiet"], "--json"),
+        (["expert", "--env", "InvertedPendulum-v5", "--teacher", "bundled", "--out", "DATA/x"], "is a file, not a"),
+        (["expert", "--env", "InvertedPendulum-v5", "--teacher", "bundled", "--out", "DATA"], "is a file, expected"),
     ],
 )
 def test_user_errors_are_one_line_and_exit_2(args, message, data_csv):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -340,6 +341,10 @@ def test_a_killed_training_process_is_reported_to_the_studio(tmp_path):
     seen += list(process.poll(timeout=1))
     assert process.exited is not None and process.exited.reason == "error"
     assert "died (exit code -9)" in process.exited.detail
+    # The dead process left session.json "running"; the Studio's side records the death.
+    stored = Session.open(session.folder)
+    assert stored.data["status"] == "interrupted"
+    assert stored.events()[-1]["kind"] == "interrupted"
 
 
 def test_damaged_log_lines_and_version_files_are_named_or_set_aside(tmp_path):
@@ -382,6 +387,8 @@ def test_a_killed_run_resumes_from_its_checkpoint_without_repeating_epochs(tmp_p
     set_aside = [json.loads(line)["step"] for line in (crashed / "metrics-discarded.jsonl").read_text().splitlines()]
     assert set_aside == [1024, 1280]
     assert session.events()[-1]["kind"] == "resume" and session.events()[-1]["discarded_metrics"] == 2
+    # It was left "running" by the process that died; the lock taken by resume notes it.
+    assert session.events()[-2]["kind"] == "interrupted" and session.events()[-2]["step"] == 768
     assert session.events()[-1]["versions_after_checkpoint"] == []  # ppo stores no versions
     assert resumed.run() == "done"
     steps = [r["step"] for r in session.metrics()]
@@ -579,20 +586,36 @@ def test_a_stop_during_discovery_stores_a_waiting_edit_but_no_interrupted_search
     stored = loop.session.reward_versions()
     assert [(v.version, v.source) for v in stored] == [(1, "edit")] and stored[0].reward == edit
     assert loop.step == 0
+    # The resume makes stages 1-2 again from the start, once: one warm-up in the buffer.
+    stopped = Session.open(loop.session.folder)
+    stopped.update(config={**stopped.config, "discovery_seconds": 2.0})
+    again = TrainingLoop.resume(stopped)
+    assert len(again.buffer) == 0 and again.version == 1
+    log = Log(again)
+    assert again.run() == "done"
+    assert [(v.version, v.source) for v in log.of(NewRewardVersion)] == [(2, "discovery")]
+    assert len(again.buffer) == cfg.warmup_steps + 512
+    assert [e for e in again.session.events() if e["kind"] == "resume"][-1]["stages_restarted"] is True
 
 
-def test_a_subscriber_that_unsubscribes_itself_and_raises_is_dropped_quietly(tmp_path):
-    cfg = fast_config(method="ppo", steps=512)
-    loop = TrainingLoop(cfg, Session.create("unsub", cfg.to_dict(), tmp_path))
+@pytest.mark.parametrize("how", ["unsubscribes itself", "registered twice"])
+def test_a_raising_subscriber_is_called_once_and_reported_at_most_once(tmp_path, how):
+    cfg = fast_config(method="ppo", steps=256)
+    loop = TrainingLoop(cfg, Session.create("broken", cfg.to_dict(), tmp_path))
     calls = []
 
-    def once(event):
+    def broken(event):
         calls.append(event)
-        unsubscribe()
-        raise RuntimeError("gone")
+        if how == "unsubscribes itself":
+            unsubscribe()  # then raises: already gone, so dropped quietly
+        raise RuntimeError("broken")
 
-    unsubscribe = loop.subscribe(once)
+    unsubscribe = loop.subscribe(broken)
+    if how == "registered twice":
+        loop.subscribe(broken)
     assert loop.run() == "done" and len(calls) == 1
+    reports = [e["kind"] for e in loop.session.events()].count("subscriber_failed")
+    assert reports == (0 if how == "unsubscribes itself" else 1)
 
 
 def test_pause_resume_and_stop_from_another_thread(tmp_path):
@@ -845,6 +868,26 @@ def test_replay_check_refuses_a_recording_rerun_cannot_decode(trained, tmp_path,
     part.write_bytes(content)
     assert main(["replay", str(copy), "--check"]) == 2
     assert f"{part.name}: rerun cannot read it" in capsys.readouterr().err
+
+
+def test_replay_check_names_a_part_cut_before_its_footer_unless_it_is_being_written(trained, tmp_path, capsys):
+    from iil_studio.cli import main
+
+    _, session, _, _, _ = trained
+    copy = tmp_path / "cut-rrd"
+    shutil.copytree(session.folder, copy)
+    stored = Session.open(copy)
+    part = stored.recording_parts()[0]
+    part.write_bytes(part.read_bytes()[: part.stat().st_size * 2 // 3])  # what SIGKILL leaves
+    assert main(["replay", str(copy), "--check"]) == 2
+    captured = capsys.readouterr()
+    assert "INCOMPLETE" in captured.out and f"part(s) end before their footer: {part.name}" in captured.err
+    stored.acquire()  # a training writing its newest part now: not judged
+    try:
+        assert main(["replay", str(copy), "--check"]) == 0
+        assert f"being written by the training process {os.getpid()}" in capsys.readouterr().out
+    finally:
+        stored.release()
 
 
 def test_bench_grid_writes_table_curves_and_json(tmp_path):

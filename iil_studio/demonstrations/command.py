@@ -19,7 +19,7 @@ import argparse
 import json
 from pathlib import Path
 
-from iil_studio.cli import UserError, positive_int, seed_int
+from iil_studio.cli import UserError, check_output, positive_int, seed_int
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -52,8 +52,7 @@ def run(args: argparse.Namespace) -> int:
     spec = get_task(args.env)
     if args.teacher is not None and args.steps is not None:
         raise UserError("--steps trains a new teacher; leave it out with --teacher")
-    if args.out.exists() and not args.out.is_dir():
-        raise UserError(f"--out {args.out} is a file, expected a folder")
+    check_output(args.out, "--out", folder=True)  # before training and recording, not after
     torch.set_num_threads(args.threads)
     if args.teacher is not None:
         if str(args.teacher) == "bundled":

@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from iil_studio.cli import positive_int, positive_seconds, seed_int
+from iil_studio.cli import check_output, positive_int, positive_seconds, seed_int
 from iil_studio.discovery.dataset import CostDataset, load_dataset
 from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryResult, Progress
 from iil_studio.discovery.training_signal import FitMetrics
@@ -122,6 +122,9 @@ def run(args: argparse.Namespace) -> int:
     else:
         dataset = load_dataset(args.data)
     cfg = _config(args)
+    for option, path in (("--out", args.out), ("--json", args.json_path), ("--checkpoint", args.checkpoint)):
+        if path is not None:
+            check_output(path, option)  # before the search, whose result an unwritable path would lose
     result = _run_with_progress(dataset, cfg, args)
     search = result.discovery
     if args.checkpoint is not None:

@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from iil_studio.symbolic.errors import RewardError
 from iil_studio.training.loop import Command, Event, Stop
 
 __all__ = ["ProcessExited", "TrainingProcess"]
@@ -128,6 +129,7 @@ class TrainingProcess:
         self.process = ctx.Process(target=_worker, args=(str(session_folder), steps, self.commands, self.events,
                                                          marker), name="iil-training", daemon=False)
         self.exited: ProcessExited | None = None
+        self.session_folder = Path(session_folder)
 
     def start(self) -> None:
         """Start the process (and the kernel warm-up beside it)."""
@@ -158,12 +160,25 @@ class TrainingProcess:
                     # empty for good, and the page must not go on showing a live stage.
                     self.exited = ProcessExited("error", f"the training process died (exit code {code}) "
                                                          "without reporting why")
+                    self._note_death()
                     yield self.exited
                 return
             wait = None
             if isinstance(event, ProcessExited):
                 self.exited = event
             yield event
+
+    def _note_death(self) -> None:
+        # The dead process left session.json "running"; taking its lock, free now, records
+        # that it was interrupted (Session.acquire), so that the session says so on disk.
+        from iil_studio.training.session import Session
+
+        try:
+            session = Session.open(self.session_folder)
+            session.acquire()
+            session.release()
+        except (RewardError, OSError):
+            pass  # another process took the session meanwhile, or it is gone: nothing to note
 
     def send_stop(self) -> None:
         """Ask the loop to stop after its current step (it then writes a checkpoint)."""

@@ -532,6 +532,9 @@ class TrainingLoop:
         self._paused = False
         self._stop = False
         self._ended = False
+        #: Stages 1-2 of step 0 (warm-up, discriminator, first discovery) ran to their end.
+        self._setup_done = False
+        self._resume_note = ""
         self.stage: Stage = "starting"
         self.version = 0
         self.reward: Reward | None = None
@@ -601,8 +604,10 @@ class TrainingLoop:
     # -- events and commands ---------------------------------------------------------------
 
     def subscribe(self, fn: Callable[[Event], None]) -> Callable[[], None]:
-        """Call ``fn(event)`` for every later event; returns a function that unsubscribes."""
-        self._subscribers.append(fn)
+        """Call ``fn(event)`` for every later event; returns a function that unsubscribes.
+        A function subscribed already stays subscribed once (it is called once per event)."""
+        if not any(f is fn for f in self._subscribers):
+            self._subscribers.append(fn)
         return lambda: self._unsubscribe(fn)
 
     def _unsubscribe(self, fn: Callable[[Event], None]) -> bool:
@@ -1119,6 +1124,7 @@ class TrainingLoop:
             "bonus_statistics": [w.get_statistics() for w in self.reward_wrappers],
             "reward_statistics": [_normalizer_state(n) for n in self.reward_normalizers],
             "episodes": [r.episodes for r in self.recorders],
+            "setup_done": self._setup_done,
             # What a resume must find: a missing file would otherwise start that part afresh.
             "files": sorted(p.name for p in tmp.iterdir()),
         }
@@ -1139,6 +1145,16 @@ class TrainingLoop:
             if missing:
                 raise TrainingError(f"session {self.session.name}: the checkpoint lacks {', '.join(missing)} "
                                     f"(in {ck}); nothing was changed")
+            # Checkpoints before this key existed: any past step 0 had ended stages 1-2.
+            setup_done = state.get("setup_done", counters["step"] > 0)
+        if not setup_done:
+            # A stop during the warm-up or the first discovery: what they left (part of a
+            # warm-up, a half-trained discriminator) is not resumed but made again from the
+            # start, as an uninterrupted run makes it; restoring it would add a second warm-up
+            # to the buffer. Versions stored meanwhile (an edit) stay, the newest in force.
+            self._adopt_latest_version()
+            return
+        self._setup_done = True
         inner = self.venv.venv
         with self._checkpoint_file("vecnormalize.pkl") as path:
             self.venv = VecNormalize.load(str(path), inner)
@@ -1239,9 +1255,16 @@ class TrainingLoop:
             # in force; the event says which, since their ``step`` lies past where training resumes.
             later = [v.version for v in session.reward_versions()
                      if isinstance(v.metadata.get("step"), int) and v.metadata["step"] > loop.step]
-            if discarded or later:
+            restart = session.has_checkpoint() and not loop._setup_done
+            if discarded or later or restart:
                 session.append_event("resume", step=loop.step, discarded_metrics=discarded,
-                                     versions_after_checkpoint=later)
+                                     versions_after_checkpoint=later, stages_restarted=restart)
+            if discarded:
+                # The recording's earlier parts cannot be cut: the viewer shows both curves
+                # past this step, so the new part says which of them was trained again.
+                loop._resume_note = (f"resumed from the checkpoint at step {loop.step}: the {discarded} epochs "
+                                     "logged after it by the process that died are trained again (their rows "
+                                     "are in metrics-discarded.jsonl); from here on, this part's values count")
         except BaseException:
             session.release()
             raise
@@ -1255,12 +1278,14 @@ class TrainingLoop:
         if self.session is not None:
             self.session.acquire()
             self._recording = SessionRecording(self.session.new_recording_part(), self.session.recording_id)
+            if self._resume_note:
+                self._recording.event(self.step, self._resume_note, "WARN")
             self.session.update(status="running")
         threads = torch.get_num_threads()
         torch.set_num_threads(1)  # small MLPs: one thread is fastest and leaves a core to the rest
         try:
             self._drain_commands()
-            if self.step == 0 and not self._stop:
+            if not self._setup_done and not self._stop:
                 if cfg.uses_expert:
                     self._set_stage("expert cost", f"running the initial policy for {cfg.warmup_steps} steps")
                     self._collect_warmup()
@@ -1272,6 +1297,7 @@ class TrainingLoop:
                     elif not self._stop:
                         self._refit(first=True)
                 self._next_refit = cfg.refit_every
+                self._setup_done = not self._stop
             elif self.method.gail_reward and self.expert_cost is not None:
                 cost = self.expert_cost.step_cost()
                 for w in self.gail_wrappers:

@@ -3,7 +3,9 @@
 The recording's parts (one per process that ran the session, all under one recording id)
 are handed to the ``rerun`` viewer that ships with rerun-sdk, which merges them. On a
 machine without a display, ``--web`` serves the web viewer instead, and ``--check`` only
-reads each part back (``rerun rrd stats``) and prints what it holds.
+reads each part back (``rerun rrd stats``), prints what it holds, and fails on a part it
+cannot decode or one that ends before its footer (``rerun rrd verify``: its process was
+killed, or the file was cut), other than the part a running training is writing.
 """
 
 from __future__ import annotations
@@ -50,6 +52,8 @@ def run(args: argparse.Namespace) -> int:
         raise SessionError(f"session {session.name} has no recording yet")
     exe = rerun_executable()
     if args.check:
+        writer = session.writer()
+        incomplete = []
         for part in parts:
             out = subprocess.run([exe, "rrd", "stats", str(part)], capture_output=True, text=True)
             # ``rrd stats`` exits 0 on a file it cannot decode: it logs ERROR and counts nothing.
@@ -59,8 +63,25 @@ def run(args: argparse.Namespace) -> int:
             if out.returncode != 0 or errors or n == 0:
                 why = (errors or out.stderr.strip().splitlines() or ["it holds no data"])[-1]
                 raise SessionError(f"{part}: rerun cannot read it: {_ANSI.sub('', why).strip()[:300]}")
-            print(f"{part}: readable, {n:,} chunks, {part.stat().st_size:,} bytes")
+            status = f"{part}: readable, {n:,} chunks, {part.stat().st_size:,} bytes"
+            if writer is not None and part == parts[-1]:
+                print(f"{status}; being written by the training process {writer}, so not yet complete")
+                continue
+            # A part is closed by a footer when its process ends; ``rrd verify`` finds a part
+            # without one (a process killed, a file cut), which ``rrd stats`` reads to the cut.
+            verify = subprocess.run([exe, "rrd", "verify", str(part)], capture_output=True, text=True)
+            if verify.returncode != 0:
+                lines = _ANSI.sub("", verify.stdout + verify.stderr).strip().splitlines()
+                why = next((line for line in lines if str(part) in line), lines[0] if lines else "")
+                incomplete.append(part.name)
+                print(f"{status}; INCOMPLETE: {why.replace(f'{str(part)!r}: ', '').strip()[:300]} "
+                      "(the process writing it was killed, or the file was cut: the viewer shows what it holds)")
+                continue
+            print(status)
         print(f"recording id {session.recording_id}, {len(parts)} part(s)")
+        if incomplete:
+            raise SessionError(f"session {session.name}: {len(incomplete)} recording part(s) end before their "
+                               f"footer: {', '.join(incomplete)}")
         return 0
     command = [exe, *(["--serve-web"] if args.web else []), *map(str, parts)]
     print(" ".join(command), flush=True)

@@ -9,6 +9,9 @@ A session is a folder ``sessions/NAME/``::
                             (set aside on resume, since training repeats those steps)
     events.jsonl            stages, commands and edits, one JSON object a line
     rollouts/step-…npz      rollout snapshots (poses and tree inputs, :mod:`iil_studio.rollouts`)
+    cost_dataset.npz        the latest cost dataset D = {(s, a, c)}: derived data, which each
+                            refit makes again from the policy buffer and the discriminator
+                            and replaces (a damaged copy is replaced at the next refit)
     checkpoints/latest/     the newest resumable checkpoint (agent, normaliser, discriminator,
                             policy buffer, loop state)
     recording/part-NNN.rrd  the Rerun recording, one part per process that ran the session;
@@ -22,6 +25,10 @@ of its own, which readers skip. One process writes a session at a time: training
 exclusive lock on ``.lock`` (:meth:`Session.acquire`), so a second ``train`` or ``serve``
 of the same session is refused before it writes anything. Opening a folder that is not a
 session, or one written by a newer iIL Studio, is refused with a message naming the file.
+``session.json``'s ``status`` is ``created``, ``running``, ``done``, ``stopped``, ``failed``
+(with ``error``) or ``interrupted``: a process died without a word while training it, which
+the next process to take the lock notes (the Studio does so as soon as its training
+process dies).
 """
 
 from __future__ import annotations
@@ -130,6 +137,45 @@ class Session:
         os.ftruncate(fd, 0)
         os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
         self._lock_fd = fd
+        try:
+            self._note_interrupted()
+        except BaseException:
+            self.release()
+            raise
+
+    def _note_interrupted(self) -> None:
+        # Under the lock the file on disk is the truth: the last writer may have changed it
+        # since this object read it, and writing the old copy back would undo that.
+        data = _read_json(self.folder / "session.json", "session file")
+        if isinstance(data, dict) and isinstance(data.get("config"), dict):
+            self.data = data
+        # A writer holds the lock for its whole life, so a session still "running" when the
+        # lock is free was left by a process that died without a word (SIGKILL, out of memory).
+        if self.data.get("status") == "running":
+            step = self.data.get("step", 0)
+            self.update(status="interrupted")
+            self.append_event("interrupted", step=step, message="the process that was training this session "
+                              "ended without recording why (killed?); it resumes from its last checkpoint")
+
+    def writer(self) -> int | None:
+        """The pid of the process that holds the writer lock now, ``None`` if none does (a
+        probe: it takes nothing and writes nothing)."""
+        if self._lock_fd is not None:
+            return os.getpid()
+        try:
+            fd = os.open(self.folder / ".lock", os.O_RDONLY)
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise SessionError(f"session {self.folder}: cannot open its lock file ({exc})") from None
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except OSError:
+            text = os.pread(fd, 32, 0).decode(errors="replace").strip()
+            return int(text) if text.isdigit() else -1
+        finally:
+            os.close(fd)  # closing drops the probe's shared lock, if it got one
+        return None
 
     def release(self) -> None:
         """Give the writer lock back (nothing if not held)."""
