@@ -482,6 +482,24 @@ def test_an_epoch_split_by_a_swap_names_both_versions(tmp_path):
     assert rows[256] == [1] and rows[512] == [1, 2] and rows[768] == [2]
 
 
+def test_a_snapshot_spanning_a_swap_values_each_step_with_its_own_version(tmp_path):
+    cfg = fast_config(method="iil-re", steps=256)
+    loop = TrainingLoop(cfg)
+    inputs = task_inputs(PENDULUM)
+    first, second = parse("pole_angle * 0.5", inputs), parse("cart_position + 2", inputs)
+    loop._install(first, "edit")
+    loop._install(second, "edit")
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(6, inputs.size))
+    rollout = Rollout(PENDULUM, np.zeros((7, 2)), np.zeros((7, 2)), X, np.zeros(6), np.zeros(6),
+                      np.array([0, 1, 1, 2, 2, 2]))
+    bonus, channels, _ = loop.node_values(rollout)
+    assert np.isnan(bonus[0])  # no tree was in force
+    np.testing.assert_allclose(bonus[1:3], 0.5 * X[1:3, inputs.index("pole_angle")])
+    np.testing.assert_allclose(bonus[3:], X[3:, inputs.index("cart_position")] + 2)
+    assert np.isnan(channels[:, :3]).all() and np.isfinite(channels[:, 3:]).all()
+
+
 def test_bad_swap_is_refused_and_changes_nothing(tmp_path):
     cfg = fast_config(method="iil-r", steps=512, refit_every=100)
     loop = TrainingLoop(cfg, Session.create("bad", cfg.to_dict(), tmp_path))

@@ -538,6 +538,8 @@ class TrainingLoop:
         self.stage: Stage = "starting"
         self.version = 0
         self.reward: Reward | None = None
+        #: Every version put in force in this process, for the steps of snapshots made under it.
+        self._trees: dict[int, Reward] = {}
         #: Constants a person locked, as (target, path): refits keep their values.
         self.locks: list[tuple[str, str]] = []
         self.fit: dict[str, float | None] = {}
@@ -846,6 +848,7 @@ class TrainingLoop:
         for r in self.recorders:
             r.reward_version = version
         self.version, self.reward, self.fit = version, reward, fit
+        self._trees[version] = reward
         infix = to_infix(as_tree(reward), self.inputs)
         if self.session is not None:
             self.session.append_event("reward_version", version=version, source=source, author=author,
@@ -1078,14 +1081,26 @@ class TrainingLoop:
         self._emit(Metrics(step, values))
 
     def node_values(self, rollout: Rollout) -> tuple[np.ndarray | None, np.ndarray | None, tuple[str, ...]]:
-        """The current tree on a rollout: b per step and the explanation channels (C, T)."""
+        """A rollout's b per step, each step's from the version in force when it ran (NaN
+        where none was), and the explanation channels (C, T) of the current tree (NaN on
+        the steps of an earlier version: its nodes are not these channels)."""
         if self.reward is None:
             return None, None, ()
         tree = as_tree(self.reward)
         values = BatchEvaluator(rollout.X).node_values(tree)
         idx = list(explanation_indices(tree))
         names = tuple(format_path(p) for p in explanation_paths(tree))
-        return values[0].astype(np.float64), values[idx].astype(np.float64), names
+        bonus, channels = values[0].astype(np.float64), values[idx].astype(np.float64)
+        versions = np.asarray(rollout.reward_version)
+        earlier = versions != self.version
+        if earlier.any():  # an episode that spans a swap
+            bonus[earlier] = channels[:, earlier] = np.nan
+            for v in np.unique(versions[earlier]):
+                reward = self._trees.get(int(v))
+                if reward is not None:
+                    at = versions == v
+                    bonus[at] = BatchEvaluator(rollout.X[at]).node_values(as_tree(reward))[0]
+        return bonus, channels, names
 
     def _snapshot(self, rollout: Rollout) -> None:
         bonus, channels, names = self.node_values(rollout)
@@ -1209,6 +1224,7 @@ class TrainingLoop:
             return
         self.version = latest.version
         self.reward = latest.reward
+        self._trees[latest.version] = latest.reward
         for w in self.reward_wrappers:
             w.set_reward(latest.reward, latest.version)
         for r in self.recorders:
