@@ -345,6 +345,11 @@ def test_a_killed_training_process_is_reported_to_the_studio(tmp_path):
     stored = Session.open(session.folder)
     assert stored.data["status"] == "interrupted"
     assert stored.events()[-1]["kind"] == "interrupted"
+    # Its recording part, cut short by the kill, is known to be so: no sign of damage.
+    assert stored.events()[-1]["recording_part"] == stored.recording_parts()[-1].name
+    from iil_studio.cli import main
+
+    assert main(["replay", str(session.folder), "--check"]) == 0
 
 
 def test_damaged_log_lines_and_version_files_are_named_or_set_aside(tmp_path):
@@ -899,7 +904,7 @@ def test_replay_check_names_a_part_cut_before_its_footer_unless_it_is_being_writ
     part.write_bytes(part.read_bytes()[: part.stat().st_size * 2 // 3])  # what SIGKILL leaves
     assert main(["replay", str(copy), "--check"]) == 2
     captured = capsys.readouterr()
-    assert "INCOMPLETE" in captured.out and f"part(s) end before their footer: {part.name}" in captured.err
+    assert "INCOMPLETE" in captured.out and f"footer without a record of why: {part.name}" in captured.err
     stored.acquire()  # a training writing its newest part now: not judged
     try:
         assert main(["replay", str(copy), "--check"]) == 0

@@ -185,7 +185,8 @@ def run(args: argparse.Namespace) -> int:
             reason = loop.run()
     finally:
         signal.signal(signal.SIGINT, previous)
-    last = session.metrics()[-1] if session.metrics() else {}
-    console.print(f"{reason} at step {loop.step}; reward version {loop.version}; "
-                  f"last task return {last.get('task_return')}; session {session.folder}")
+    rows = session.metrics()
+    ret = rows[-1].get("task_return") if rows else None
+    console.print(f"{reason} at step {loop.step}; reward version {loop.version}; last task return "
+                  f"{'none yet' if ret is None else f'{ret:.1f}'}; session {session.folder}")
     return 0

@@ -16,6 +16,10 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from iil_studio.training.session import Session
 
 __all__ = ["add_arguments", "rerun_executable", "run"]
 
@@ -52,37 +56,55 @@ def run(args: argparse.Namespace) -> int:
         raise SessionError(f"session {session.name} has no recording yet")
     exe = rerun_executable()
     if args.check:
-        writer = session.writer()
-        incomplete = []
-        for part in parts:
-            out = subprocess.run([exe, "rrd", "stats", str(part)], capture_output=True, text=True)
-            # ``rrd stats`` exits 0 on a file it cannot decode: it logs ERROR and counts nothing.
-            errors = [line for line in out.stderr.splitlines() if "ERROR" in line]
-            chunks = re.search(r"^num_chunks = ([\d\s]+)$", out.stdout, re.MULTILINE)
-            n = int(re.sub(r"\s", "", chunks.group(1))) if chunks else 0
-            if out.returncode != 0 or errors or n == 0:
-                why = (errors or out.stderr.strip().splitlines() or ["it holds no data"])[-1]
-                raise SessionError(f"{part}: rerun cannot read it: {_ANSI.sub('', why).strip()[:300]}")
-            status = f"{part}: readable, {n:,} chunks, {part.stat().st_size:,} bytes"
-            if writer is not None and part == parts[-1]:
-                print(f"{status}; being written by the training process {writer}, so not yet complete")
-                continue
-            # A part is closed by a footer when its process ends; ``rrd verify`` finds a part
-            # without one (a process killed, a file cut), which ``rrd stats`` reads to the cut.
-            verify = subprocess.run([exe, "rrd", "verify", str(part)], capture_output=True, text=True)
-            if verify.returncode != 0:
-                lines = _ANSI.sub("", verify.stdout + verify.stderr).strip().splitlines()
-                why = next((line for line in lines if str(part) in line), lines[0] if lines else "")
-                incomplete.append(part.name)
-                print(f"{status}; INCOMPLETE: {why.replace(f'{str(part)!r}: ', '').strip()[:300]} "
-                      "(the process writing it was killed, or the file was cut: the viewer shows what it holds)")
-                continue
-            print(status)
-        print(f"recording id {session.recording_id}, {len(parts)} part(s)")
-        if incomplete:
-            raise SessionError(f"session {session.name}: {len(incomplete)} recording part(s) end before their "
-                               f"footer: {', '.join(incomplete)}")
-        return 0
+        return _check(session, parts, exe)
     command = [exe, *(["--serve-web"] if args.web else []), *map(str, parts)]
     print(" ".join(command), flush=True)
     return subprocess.call(command)
+
+
+def _check(session: Session, parts: list[Path], exe: str) -> int:
+    """``--check``: read every part back; fail on damage, print what each holds."""
+    from iil_studio.training.session import SessionError
+
+    writer = session.writer()
+    # Parts whose process is known to have been killed (noted when the session was next
+    # opened for writing): cut short, or even empty, as expected, and no sign of damage.
+    killed = {e.get("recording_part") for e in session.events() if e.get("kind") == "interrupted"}
+    incomplete = []
+    for part in parts:
+        out = subprocess.run([exe, "rrd", "stats", str(part)], capture_output=True, text=True)
+        # ``rrd stats`` exits 0 on a file it cannot decode: it logs ERROR and counts nothing.
+        errors = [line for line in out.stderr.splitlines() if "ERROR" in line]
+        chunks = re.search(r"^num_chunks = ([\d\s]+)$", out.stdout, re.MULTILINE)
+        n = int(re.sub(r"\s", "", chunks.group(1))) if chunks else 0
+        if n == 0 and not errors and part.name in killed:
+            print(f"{part}: empty: its process was killed before it wrote anything, as the session's events record")
+            continue
+        if out.returncode != 0 or errors or n == 0:
+            why = (errors or out.stderr.strip().splitlines() or ["it holds no data"])[-1]
+            raise SessionError(f"{part}: rerun cannot read it: {_ANSI.sub('', why).strip()[:300]}")
+        status = f"{part}: readable, {n:,} chunks, {part.stat().st_size:,} bytes"
+        if writer is not None and part == parts[-1]:
+            print(f"{status}; being written by the training process {writer}, so not yet complete")
+            continue
+        # A part is closed by a footer when its process ends; ``rrd verify`` finds a part
+        # without one (a process killed, a file cut), which ``rrd stats`` reads to the cut.
+        verify = subprocess.run([exe, "rrd", "verify", str(part)], capture_output=True, text=True)
+        if verify.returncode == 0:
+            print(status)
+            continue
+        lines = _ANSI.sub("", verify.stdout + verify.stderr).strip().splitlines()
+        why = next((line for line in lines if str(part) in line), lines[0] if lines else "")
+        why = why.replace(f'"{part}": ', "").strip()[:300]
+        if part.name in killed:
+            print(f"{status}; ends before its footer ({why}): its process was killed, as the session's events "
+                  "record; the viewer shows what it holds")
+        else:
+            incomplete.append(part.name)
+            print(f"{status}; INCOMPLETE: {why} (the process writing it was killed, or the file was cut: the "
+                  "viewer shows what it holds)")
+    print(f"recording id {session.recording_id}, {len(parts)} part(s)")
+    if incomplete:
+        raise SessionError(f"session {session.name}: {len(incomplete)} recording part(s) end before their footer "
+                           f"without a record of why: {', '.join(incomplete)}")
+    return 0

@@ -153,9 +153,12 @@ class Session:
         # lock is free was left by a process that died without a word (SIGKILL, out of memory).
         if self.data.get("status") == "running":
             step = self.data.get("step", 0)
+            parts = self.recording_parts()
             self.update(status="interrupted")
-            self.append_event("interrupted", step=step, message="the process that was training this session "
-                              "ended without recording why (killed?); it resumes from its last checkpoint")
+            # The newest part is the one it was writing (each run starts one), cut short.
+            self.append_event("interrupted", step=step, recording_part=parts[-1].name if parts else None,
+                              message="the process that was training this session ended without recording "
+                              "why (killed?); it resumes from its last checkpoint")
 
     def writer(self) -> int | None:
         """The pid of the process that holds the writer lock now, ``None`` if none does (a
