@@ -49,8 +49,9 @@ def measure_apply(studio: Studio, n: int) -> list[float]:
     out = []
     for i in range(n):
         with studio.lock:
-            studio.pending = parse(f"{0.5 + 0.01 * i} * pole_angle + cart_position", studio.inputs)
-            studio.pending_records = []
+            edit = studio.edit_state()  # the edit of Python callers, which no page shows
+            edit.pending = parse(f"{0.5 + 0.01 * i} * pole_angle + cart_position", studio.inputs)
+            edit.records = []
             want["v"] = studio.version + 1
         got.clear()
         t0 = time.perf_counter()

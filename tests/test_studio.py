@@ -77,14 +77,17 @@ def browser():
         b.close()
 
 
-def _open(browser, url):
-    page = browser.new_page(viewport={"width": 1500, "height": 950})
-    page.goto(url)
-    page.wait_for_selector("[data-testid=status]", timeout=60_000)
-    # viser warns about software WebGL (headless chromium has no GPU); hide the notice so
-    # screenshots show the page.
-    page.add_style_tag(content="[class*=mantine-Notifications-root]{display:none !important}")
-    return page
+def _open(browser, url, n: int = 1):
+    """A new page (``n`` > 1: a list of ``n``, each in its own browser context, loading at once)."""
+    pages = [browser.new_page(viewport={"width": 1500, "height": 950}) for _ in range(n)]
+    for page in pages:
+        page.goto(url, wait_until="commit")
+    for page in pages:
+        page.wait_for_selector("[data-testid=status]", timeout=60_000)
+        # viser warns about software WebGL (headless chromium has no GPU); hide the notice so
+        # screenshots show the page.
+        page.add_style_tag(content="[class*=mantine-Notifications-root]{display:none !important}")
+    return pages[0] if n == 1 else pages
 
 
 def _version(page) -> int:
@@ -122,6 +125,14 @@ def _fill(page, label: str, text: str):
 
 def _click(page, name: str):
     page.get_by_role("button", name=name, exact=True).click()
+
+
+def _edit_root(page, box: str, text: str, button: str):
+    """Edit the root with ``text`` typed in ``box`` and ``button``; wait for the preview."""
+    _select_node(page, r"^\S")
+    _fill(page, box, text)
+    _click(page, button)
+    page.wait_for_selector("[data-testid=preview]", timeout=30_000)
 
 
 def _stored(session: Path) -> list:
@@ -165,7 +176,7 @@ def test_malformed_expression_shows_error_and_changes_nothing(served, browser):
     _select_node(page, r"^\S")  # the root
     _fill(page, "Expression", "pole_angle + * 2")
     _click(page, "Replace subtree")
-    err = page.wait_for_selector("[data-testid=error-position]", timeout=10_000)
+    err = page.wait_for_selector("[data-testid=error-position]", timeout=30_000)
     assert "^" in err.inner_text()
     assert _version(page) == before and len(_stored(session)) == n_stored
     assert page.get_by_role("button", name="Apply", exact=True).is_disabled()
@@ -179,10 +190,7 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     start = _wait_version(page, 1, 120)
     _tab(page, "Edit")
     _fill(page, "Your name", "ana")
-    _select_node(page, r"^\S")
-    _fill(page, "Expression", "0.5 * pole_angle + cart_position")
-    _click(page, "Replace subtree")
-    page.wait_for_selector("[data-testid=preview]", timeout=10_000)
+    _edit_root(page, "Expression", "0.5 * pole_angle + cart_position", "Replace subtree")
     _click(page, "Apply")
     v1 = _wait_version(page, start + 1)
     time.sleep(0.5)
@@ -193,10 +201,13 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     _select_node(page, r"0\.5")
     _fill(page, "Constant", "not a number")
     _click(page, "Set constant")
-    page.wait_for_selector("text=is not a number", timeout=10_000)
+    page.wait_for_selector("text=is not a number", timeout=30_000)
     _fill(page, "Constant", "0.75")
     _click(page, "Set constant")
-    page.wait_for_selector("[data-testid=preview]", timeout=10_000)
+    page.wait_for_selector("[data-testid=preview]", timeout=30_000)
+    # The selection stays on the constant just set, now showing its new value.
+    page.wait_for_function("[...document.querySelectorAll('input')].some(i => /0\\.75 +\\(root/.test(i.value))",
+                           timeout=30_000)
     page.screenshot(path=str(SCREENSHOTS / "studio-edit-preview.png"), full_page=True)
     _click(page, "Apply")
     v2 = _wait_version(page, v1 + 1)
@@ -221,7 +232,7 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     stored = _stored(session)
     assert stored[-1].version == v3 and stored[-1].source == "undo"
     assert stored[-1].reward == next(s.reward for s in stored if s.version == v1)
-    # Every page shares the name box; a version is stored under the clicking page's name.
+    # Each page has its own name box; a version is stored under the clicking page's name.
     _tab(other, "Edit")
     _fill(other, "Your name", "bo")
     _click(page, "Redo")
@@ -230,6 +241,79 @@ def test_constant_edit_is_applied_hot_swapped_and_undone(served, browser):
     assert stored[-1].version == v4 and stored[-1].source == "redo" and stored[-1].metadata["author"] == "ana"
     page.close()
     other.close()
+
+
+def _value(page, label: str) -> str:
+    return page.locator(f"label:text-is('{label}')").locator("xpath=ancestor::div[2]").locator("input").first.input_value()
+
+
+def _apply_enabled(page) -> bool:
+    return page.get_by_role("button", name="Apply", exact=True).is_enabled()
+
+
+def test_each_page_has_its_own_editor(served, browser):
+    """Two people (two browser contexts) edit at once: neither stacks onto, applies or
+    discards the other's edit; a closed page's edit is gone from a page opened later."""
+    url, session, _ = served
+    alice, bob = _open(browser, url, 2)
+    _wait_version(alice, 1, 120)
+    # Paused, training installs no refit that would discard the pending edits under test.
+    _click(alice, "Pause training")
+    alice.get_by_role("button", name="Resume training", exact=True).wait_for(timeout=60_000)
+    try:
+        for page in (alice, bob):
+            _tab(page, "Edit")
+        _fill(alice, "Your name", "alice")
+        assert _value(bob, "Your name") == ""
+        _edit_root(alice, "Expression", "0.7 * pole_angle", "Replace subtree")
+        alice.wait_for_function("document.querySelector('[data-testid=editor-tree]')?.innerText"
+                                ".includes('your pending edit')", timeout=30_000)
+        assert _apply_enabled(alice) and not _apply_enabled(bob)
+        # Bob's page draws the version in force, not Alice's pending edit.
+        bob.wait_for_selector("[data-testid=editor-tree]", timeout=30_000)
+        assert "pending" not in bob.locator("[data-testid=editor-tree]").inner_text()
+        assert _value(bob, "Expression") == "" and bob.locator("[data-testid=preview]").count() == 0
+        # Bob's edit and his Discard leave Alice's pending edit alone.
+        _fill(bob, "Your name", "bob")
+        _edit_root(bob, "New branch", "cart_position", "Add branch")
+        _click(bob, "Discard")
+        bob.wait_for_function("!document.querySelector('[data-testid=preview]')", timeout=30_000)
+        assert not _apply_enabled(bob) and _apply_enabled(alice)
+        assert alice.locator("[data-testid=preview]").count() == 1
+        _edit_root(bob, "Expression", "0.3 * cart_position", "Replace subtree")
+        # Alice applies her edit alone, under her name; Bob's pending edit goes, on his page only.
+        before = _version(alice)
+        _click(alice, "Apply")
+        v = _wait_version(alice, before + 1)
+        stored = _stored(session)[-1]
+        assert stored.version == v and stored.metadata["author"] == "alice"
+        assert [(e["kind"], e["author"]) for e in stored.metadata["edits"]] == [("replace_subtree", "alice")]
+        from iil_studio.symbolic.text import parse
+        from iil_studio.symbolic.tree import as_tree
+        from iil_studio.tasks import task_inputs
+
+        assert as_tree(stored.reward) == parse("0.7 * pole_angle", task_inputs("InvertedPendulum-v5"))
+        bob.wait_for_selector("text=while your edit was pending", timeout=30_000)
+        assert not _apply_enabled(bob)
+        time.sleep(0.5)
+        assert "was pending" not in alice.content()
+        # An overflowing constant part is named on the page and cannot be applied.
+        _edit_root(alice, "Expression", "1e300 * 1e300 * pole_angle", "Replace subtree")
+        warning = alice.wait_for_selector("[data-testid=value-warning]", timeout=30_000).inner_text()
+        assert "overflows float64" in warning and "1e+300 * 1e+300" in warning and not _apply_enabled(alice)
+        # A page closed mid-edit takes its edit and its half-typed text with it.
+        _fill(bob, "Expression", "cart_pos")
+        bob.close()
+        carol = _open(browser, url)
+        _tab(carol, "Edit")
+        carol.get_by_role("button", name="Apply", exact=True).wait_for(timeout=30_000)
+        assert _value(carol, "Expression") == "" and _value(carol, "Your name") == ""
+        assert not _apply_enabled(carol) and carol.locator("[data-testid=preview]").count() == 0
+        assert _stored(session)[-1].version == v  # neither the overflowing edit nor Bob's was stored
+        carol.close()
+    finally:
+        _click(alice, "Resume training")
+        alice.close()
 
 
 def test_ctrl_c_leaves_the_session_resumable(served):

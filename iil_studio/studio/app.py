@@ -1,9 +1,11 @@
 """The Studio: a Viser app over a running training loop.
 
 One :class:`Studio` serves one session. A pump thread reads the training process's events
-(:mod:`iil_studio.studio.channel`) and updates the page; every connected browser sees the
-same state, because every control lives in the server's shared GUI — including the editor,
-which several people therefore use like a shared document. The page has:
+(:mod:`iil_studio.studio.channel`) and updates the page. Every connected browser sees the
+same training state (status, charts, the tree in force, versions, rollout, explanation),
+which lives in the server's shared GUI; the editor is each page's own
+(:mod:`iil_studio.studio.editor`), so two people editing at once never touch each other's
+pending edit. The page has:
 
 * a status line: the stage running (expert cost, discovery, agent) with its progress, the
   method, step and reward version, and pause/resume;
@@ -14,17 +16,17 @@ which several people therefore use like a shared document. The page has:
   history with what changed between versions;
 * **Rollout**: the latest episode replayed in the 3D scene with a scrubber and speed
   control (:mod:`iil_studio.studio.rollout_view`), and each branch's contribution to b;
-* **Edit**: the reward editor (select a node; set a constant, change the operator, replace
-  or prune a branch, add a branch), a preview of the edit on the cost dataset (R and
-  disagreement against the expert cost, learned vs expert cost, value distributions), then
-  apply (hot-swapped into training as the next version), undo and redo;
+* **Edit**: this page's reward editor (select a node; set a constant, change the operator,
+  replace or prune a branch, add a branch), a preview of the edit on the cost dataset (R
+  and disagreement against the expert cost, learned vs expert cost, value distributions,
+  values the evaluator would clip), the pending tree, then apply (hot-swapped into
+  training as the next version), undo and redo;
 * **Explain**: a generated description of the reward (:mod:`iil_studio.symbolic.description`).
 """
 
 from __future__ import annotations
 
 import html
-import math
 import threading
 import time
 from collections.abc import Callable
@@ -35,16 +37,13 @@ import numpy as np
 import plotly.graph_objects as go
 import viser
 
-from iil_studio.discovery.training_signal import fit_metrics
 from iil_studio.rollouts import Rollout, load_rollout
 from iil_studio.studio.channel import ProcessExited, TrainingProcess
-from iil_studio.studio.tree_view import NodeEntry, node_list, node_values, render_tree_svg
-from iil_studio.symbolic import edits
+from iil_studio.studio.editor import EditorPage, EditState, check_values, error_html, plot_figure, refusal
+from iil_studio.studio.tree_view import node_values, render_tree_svg
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.evaluate import evaluate
-from iil_studio.symbolic.operators import OPERATORS
 from iil_studio.symbolic.text import to_infix, to_latex
-from iil_studio.symbolic.tree import Const, Reward, as_tree, parse_path
+from iil_studio.symbolic.tree import Reward, as_tree
 from iil_studio.tasks import make_env
 from iil_studio.training.loop import (
     CheckpointSaved,
@@ -60,7 +59,7 @@ from iil_studio.training.loop import (
 )
 from iil_studio.training.session import Session
 
-__all__ = ["Studio", "VersionInfo"]
+__all__ = ["Studio", "VersionInfo", "error_html"]
 
 _STAGES = ("expert cost", "discovery", "agent")
 _LATEST = "latest (follows training)"
@@ -80,13 +79,8 @@ class VersionInfo:
     fit: dict[str, float]
     changes: str
     note: str = ""
-
-
-def _figure(title: str, height: int = 260) -> go.Figure:
-    fig = go.Figure()
-    fig.update_layout(title=dict(text=title, font=dict(size=13)), height=height, margin=dict(l=40, r=10, t=36, b=30),
-                      legend=dict(orientation="h", y=-0.25), template="plotly_white")
-    return fig
+    #: the constants locked in refits from this version on, ``"target/path"`` keys.
+    locked: tuple[str, ...] = ()
 
 
 def latex_svg(latex: str, fontsize: int = 13) -> str:
@@ -107,25 +101,11 @@ def latex_svg(latex: str, fontsize: int = 13) -> str:
     return svg[svg.index("<svg"):]
 
 
-def _constant(text: str) -> float:
-    """The number typed in the Constant box; a clear error for anything else."""
-    try:
-        value = float(str(text).strip())
-    except ValueError:
-        raise RewardError(f"{str(text)[:40]!r} is not a number (write e.g. 0.5, -2 or 1e-4)") from None
-    if not math.isfinite(value):
-        raise RewardError(f"a constant must be a finite number, got {str(text)[:40]!r}")
-    return value
-
-
-def error_html(message: str, text: str = "", position: int | None = None) -> str:
-    """An inline error: the message, and the text with a caret under ``position``."""
-    out = f'<div class="iil-error"><b>Error:</b> {html.escape(message)}'
-    if text and position is not None and 0 <= position <= len(text):
-        caret = " " * position + "^"
-        out += (f'<pre data-testid="error-position">{html.escape(text)}\n'
-                f"{caret}</pre>")
-    return out + "</div>"
+def _lock_keys(stored: Any) -> tuple[str, ...]:
+    """The ``locked`` keys stored with a version (anything else there: none)."""
+    if not isinstance(stored, (list, tuple)):
+        return ()
+    return tuple(k for k in stored if isinstance(k, str))
 
 
 class Studio:
@@ -167,19 +147,16 @@ class Studio:
         self.finished: str | None = None
         self.failures: list[str] = []
         self.refit_notice = ""
-        # Editor state: the pending (previewed, not yet applied) edit and the undo/redo stacks.
-        self.pending: Reward | None = None
-        self.pending_records: list[dict[str, Any]] = []
-        self.locks: set[str] = set()
         self._pause_notice = ""
-        self._applied: Reward | None = None  # what the last Apply sent, until its version arrives
-        #: Each open page's name, by viser client id (see :meth:`_note_author`).
-        self._authors: dict[int, str] = {}
+        #: Each open page's editor, by viser client id (built when the page connects).
+        self.editors: dict[int, EditorPage] = {}
+        #: The edit of Python callers (tests, benchmarks), which no page shows.
+        self.script_edit = EditState()
+        self._swap_page: int | None = None  # the page whose swap training answers next
         self.undo_stack: list[Reward] = [v.reward for v in self.versions[:-1]]
         self.redo_stack: list[Reward] = []
         self.applied_at: dict[int, float] = {}
         self.listeners: list[Callable[[Any], None]] = []
-        self._entries: list[NodeEntry] = []
         self._redraw = threading.Event()
         self._dirty: set[str] = set()
         self._dirty_lock = threading.Lock()
@@ -189,6 +166,8 @@ class Studio:
         self.server.gui.configure_theme(control_layout="fixed", control_width="large", show_share_button=False,
                                         brand_color=(33, 102, 172))
         self._build_gui()
+        self.server.on_client_connect(self._on_connect)
+        self.server.on_client_disconnect(self._on_disconnect)
         paths = session.rollout_paths()
         if paths:
             try:
@@ -197,7 +176,8 @@ class Studio:
                 pass
         self._refresh_all()
         self._running = True
-        threading.Thread(target=self._redraw_loop, daemon=True, name="iil-studio-redraw").start()
+        self._drawer = threading.Thread(target=self._redraw_loop, daemon=True, name="iil-studio-redraw")
+        self._drawer.start()
         self._pump = threading.Thread(target=self._pump_events, daemon=True, name="iil-studio-events")
         self._pump.start()
 
@@ -207,7 +187,8 @@ class Studio:
     def _info_from_stored(v: Any) -> VersionInfo:
         m = v.metadata
         return VersionInfo(v.version, v.reward, v.source, str(m.get("author", "")), int(m.get("step", 0)),
-                           dict(m.get("fit") or {}), str(m.get("changes", "")), str(m.get("note", "")))
+                           dict(m.get("fit") or {}), str(m.get("changes", "")), str(m.get("note", "")),
+                           _lock_keys(m.get("locked")))
 
     @property
     def reward(self) -> Reward | None:
@@ -219,7 +200,8 @@ class Studio:
         """The version in force (0: none yet)."""
         return self.versions[-1].version if self.versions else 0
 
-    def _load_dataset(self) -> None:
+    def load_dataset(self) -> None:
+        """Read the cost dataset again if training wrote a new one."""
         path = self.session.dataset_path
         if not path.exists() or path.stat().st_mtime == self._dataset_mtime:
             return
@@ -248,8 +230,8 @@ class Studio:
         self.h_resume.on_click(lambda _: self._send(Resume()))
         tabs = gui.add_tab_group()
         with tabs.add_tab("Training", viser.Icon.CHART_LINE):
-            self.h_returns = gui.add_plotly(_figure("Returns"), aspect=1.6)
-            self.h_fits = gui.add_plotly(_figure("Fit to the expert cost"), aspect=1.6)
+            self.h_returns = gui.add_plotly(plot_figure("Returns"), aspect=1.6)
+            self.h_fits = gui.add_plotly(plot_figure("Fit to the expert cost"), aspect=1.6)
         with tabs.add_tab("Reward", viser.Icon.BINARY_TREE):
             self.h_tree = gui.add_html("<p>No reward tree yet.</p>")
             self.h_formula = gui.add_html("")
@@ -261,64 +243,48 @@ class Studio:
                                               hint="follow the latest snapshot, or replay a stored one")
             self.h_episode.on_update(lambda _: self._on_episode())
             self.player = RolloutPlayer(self.server, self.mj_model, dt=self.dt, gui=gui, on_frame=self._on_frame)
-            self.h_branches = gui.add_plotly(_figure("Branch contributions to b"), aspect=1.4)
-        with tabs.add_tab("Edit", viser.Icon.PENCIL):
-            self._build_editor(gui)
+            self.h_branches = gui.add_plotly(plot_figure("Branch contributions to b"), aspect=1.4)
+        self._edit_tab = tabs.add_tab("Edit", viser.Icon.PENCIL)
+        with self._edit_tab:
+            gui.add_markdown("Your own editor: other open pages see the versions you apply, not your pending edit.")
         with tabs.add_tab("Explain", viser.Icon.INFO_CIRCLE):
             self.h_explain = gui.add_markdown("No reward yet.")
 
-    def _build_editor(self, gui: Any) -> None:
-        self.h_author = gui.add_text("Your name", "", hint="stored with every edit you apply")
-        self.h_node = gui.add_dropdown("Node", ["(no tree yet)"])
-        self.h_node_info = gui.add_markdown("")
-        # A text box, not a number input: viser's rounds to its step and mangles 1e-4.
-        self.h_const = gui.add_text("Constant", "0.0", hint="a finite number, e.g. 0.5, -2, 1e-4")
-        self.h_set_const = gui.add_button("Set constant")
-        self.h_lock = gui.add_checkbox("Lock this constant in refits", False)
-        self.h_op = gui.add_dropdown("Operator", ["-"])
-        self.h_set_op = gui.add_button("Change operator")
-        self.h_expr = gui.add_text("Expression", "", hint="a subtree in infix, e.g. greater_than(torso_height, 1.2)")
-        self.h_replace = gui.add_button("Replace subtree")
-        self.h_prune = gui.add_button("Prune branch")
-        self.h_wrap_op = gui.add_dropdown("Add branch with", [n for n, o in OPERATORS.items() if o.arity == 2],
-                                          initial_value="add")
-        self.h_wrap_expr = gui.add_text("New branch", "", hint="the other argument, e.g. 0.1 * forward_velocity")
-        self.h_wrap = gui.add_button("Add branch")
-        self.h_error = gui.add_html("")
-        self.h_preview = gui.add_html("")
-        self.h_scatter = gui.add_plotly(_figure("Learned vs expert cost"), aspect=1.2, visible=False)
-        self.h_hist = gui.add_plotly(_figure("Reward values"), aspect=1.6, visible=False)
-        self.h_apply = gui.add_button("Apply", color="green", disabled=True)
-        self.h_discard = gui.add_button("Discard", disabled=True)
-        self.h_undo = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP)
-        self.h_redo = gui.add_button("Redo", icon=viser.Icon.ARROW_FORWARD_UP, disabled=True)
-        self.h_author.on_update(self._note_author)
-        self.h_node.on_update(lambda _: self._on_select())
-        self.h_set_const.on_click(lambda e: self._edit("set_constant", e))
-        self.h_set_op.on_click(lambda e: self._edit("change_operator", e))
-        self.h_replace.on_click(lambda e: self._edit("replace_subtree", e))
-        self.h_prune.on_click(lambda e: self._edit("prune", e))
-        self.h_wrap.on_click(lambda e: self._edit("wrap", e))
-        self.h_lock.on_update(lambda _: self._on_lock())
-        self.h_apply.on_click(self.apply)
-        self.h_discard.on_click(lambda _: self.discard())
-        self.h_undo.on_click(self.undo)
-        self.h_redo.on_click(self.redo)
+    # -- each page's editor --------------------------------------------------------------------
 
-    def _note_author(self, event: Any) -> None:
-        # The editor's widgets are shared by every open page, the name box too: each page's
-        # own name is kept from its own typing, so that an edit is stored under the name of
-        # whoever clicked, not of whoever typed last.
-        if getattr(event, "client_id", None) is not None:
-            self._authors[event.client_id] = str(self.h_author.value).strip()
+    def _on_connect(self, client: viser.ClientHandle) -> None:
+        # viser nests a client's elements inside a server container for that client only
+        # (ClientHandle's documented "GUI containers nest one way"), so the page's editor
+        # sits in the shared Edit tab. A tab's ``with`` block is one context at a time:
+        # the Studio's lock keeps two pages connecting at once from entering it together.
+        with self.lock:
+            with self._edit_tab:
+                page = EditorPage(self, client)
+            if client.client_id not in self.server.get_clients():
+                return  # the page closed while its editor was being built
+            self.editors[client.client_id] = page
+            page.refresh()
 
-    def _author(self, event: Any = None) -> str:
-        """The name of the page that sent ``event`` (a page that never typed one: none);
-        without an event (called from Python), the name box's."""
-        client_id = getattr(event, "client_id", None)
-        if client_id is None:
-            return self.h_author.value.strip()
-        return self._authors.get(client_id, "")
+    def _on_disconnect(self, client: viser.ClientHandle) -> None:
+        with self.lock:
+            self.editors.pop(client.client_id, None)
+
+    def edit_state(self, page: int | None = None) -> EditState:
+        """The edit of page ``page`` (a viser client id); ``None``: the edit of Python
+        callers, which no page shows (set its ``pending`` and call :meth:`apply`).
+
+        :raises RewardError: if no such page is open.
+        """
+        if page is None:
+            return self.script_edit
+        try:
+            return self.editors[page].state
+        except KeyError:
+            raise RewardError(f"no open page has client id {page}") from None
+
+    def mark_page(self, page: int) -> None:
+        """Ask for page ``page``'s editor tree to be redrawn."""
+        self._mark(f"page:{page}")
 
     # -- events from training ----------------------------------------------------------------
 
@@ -352,7 +318,8 @@ class Studio:
             elif isinstance(event, RolloutSnapshot):
                 self._show_rollout(event.rollout)
             elif isinstance(event, CommandFailed):
-                self._alert(f"training refused the {event.command}: {event.message}")
+                page = self._swap_page if event.command == "swap_reward" else None
+                self._alert(f"training refused the {event.command}: {event.message}", page)
             elif isinstance(event, CheckpointSaved):
                 pass
             elif isinstance(event, Finished):
@@ -370,7 +337,7 @@ class Studio:
     def _on_version(self, event: NewRewardVersion) -> None:
         meta = event.metadata
         info = VersionInfo(event.version, event.reward, event.source, event.author, event.step, dict(event.fit),
-                           event.changes, str(meta.get("note", "")))
+                           event.changes, str(meta.get("note", "")), _lock_keys(meta.get("locked")))
         previous = self.versions[-1] if self.versions else None
         self.versions.append(info)
         # Undo walks back through the versions people saw, redo forward again; a version
@@ -391,23 +358,12 @@ class Studio:
         if event.source == "refit" and previous is not None and previous.source in ("edit", "undo", "redo"):
             self.refit_notice = (f"The refit started from your edited version {previous.version} and changed: "
                                  f"{event.changes or 'nothing'}." + (f" ({info.note})" if info.note else ""))
-        self._load_dataset()
-        # The version that an Apply on this page asked for is no news; any other arrived under
-        # the page's pending edit and selection.
-        ours = self._applied is not None and event.reward == self._applied
-        self._applied = None
-        if self.pending is not None and not ours:
-            # Training moved on under the edit: it cannot be applied to a tree it was not made on.
-            self.h_error.content = error_html(
-                f"training installed version {event.version} ({event.source}) while your edit was pending; "
-                "the edit was discarded, since it was made on the tree before: make it again on this one")
-        selected = self.h_node.value
-        self.pending, self.pending_records = None, []
+        self.load_dataset()
         self._refresh_all()
-        self._preview()
-        if previous is not None and not ours and selected not in self.h_node.options and not self.h_error.content:
-            self.h_error.content = error_html(
-                f"the node you had selected ({selected}) is not in version {event.version}; select a node again")
+        # Every pending edit was made on the tree before; each page is told on its own.
+        self.script_edit.new_version(event.reward)
+        for page in list(self.editors.values()):
+            page.on_version(event, previous is not None)
 
     def _episode_options(self) -> None:
         names = [p.stem for p in self.session.rollout_paths()[-200:]]
@@ -425,7 +381,7 @@ class Studio:
             try:
                 rollout = load_rollout(paths[-1])
             except RewardError as exc:
-                self.h_error.content = error_html(str(exc))
+                self._alert(str(exc))
                 return
             self._show_rollout(rollout, chosen=True)
 
@@ -446,17 +402,16 @@ class Studio:
     # -- refreshing the page ---------------------------------------------------------------
 
     def _refresh_all(self) -> None:
-        self._load_dataset()
+        self.load_dataset()
         self._refresh_status()
         self._refresh_charts()
         self._refresh_tree()
         self._refresh_formula()
         self._refresh_versions()
-        self._refresh_node_list()
         self._refresh_explain()
         self._refresh_branches()
-        self.h_redo.disabled = not self.redo_stack
-        self.h_undo.disabled = not self.undo_stack
+        for page in list(self.editors.values()):
+            page.refresh_history()
 
     def _refresh_status(self) -> None:
         stage = self.stage
@@ -485,14 +440,14 @@ class Studio:
     def _draw_charts(self) -> None:
         rows = list(self.metrics)
         steps = [r.get("step", 0) for r in rows]
-        fig = _figure("Returns")
+        fig = plot_figure("Returns")
         for key, name in _CURVES:
             ys = [r.get(key) for r in rows]
             if any(y is not None for y in ys):
                 fig.add_trace(go.Scatter(x=steps, y=ys, mode="lines", name=name))
         fig.update_xaxes(title_text="environment steps")
         self.h_returns.figure = fig
-        fit = _figure("Fit to the expert cost")
+        fit = plot_figure("Fit to the expert cost")
         for key, name in _FITS:
             ys = [r.get(key) for r in rows]
             if any(y is not None for y in ys):
@@ -512,13 +467,6 @@ class Studio:
         except RewardError:
             return None
         return None
-
-    def _selected(self) -> NodeEntry | None:
-        options = [e.option for e in self._entries]
-        try:
-            return self._entries[options.index(self.h_node.value)]
-        except ValueError:
-            return None
 
     def _refresh_tree(self) -> None:
         self._mark("tree")
@@ -541,25 +489,26 @@ class Studio:
             self._redraw.clear()
             with self._dirty_lock:
                 parts, self._dirty = self._dirty, set()
-            for name in ("tree", "branches", "formula", "charts", "explain"):
-                if name not in parts:
-                    continue
+            jobs = [(name, draw[name]) for name in ("tree", "branches", "formula", "charts", "explain")
+                    if name in parts]
+            # Each page's editor tree is a part of its own, "page:<client id>".
+            jobs += [(name, editor.draw_tree) for name in sorted(parts) if name.startswith("page:")
+                     and (editor := self.editors.get(int(name[5:]))) is not None]
+            for name, fn in jobs:
                 try:
-                    draw[name]()
+                    fn()
                 except Exception as exc:  # noqa: BLE001 - a failed drawing must not stop later ones
                     self.failures.append(f"redraw {name}: {type(exc).__name__}: {exc}")
             time.sleep(1 / 30)
 
     def _draw_tree(self) -> None:
-        reward = self.pending if self.pending is not None else self.reward
+        # The version in force: each page's pending edit is drawn in its own editor.
+        reward = self.reward
         if reward is None:
             self.h_tree.content = "<p>No reward tree yet: the first appears when discovery ends.</p>"
             return
-        sel = self._selected()
-        title = (f"pending edit of version {self.version}" if self.pending is not None
-                 else f"version {self.version}" + (f", frame {self.frame}" if self.rollout is not None else ""))
-        svg = render_tree_svg(reward, self.inputs, values=self._current_values() if self.pending is None else None,
-                              selected=(sel.target, sel.path) if sel else None, title=title)
+        title = f"version {self.version}" + (f", frame {self.frame}" if self.rollout is not None else "")
+        svg = render_tree_svg(reward, self.inputs, values=self._current_values(), title=title)
         # Natural size in a scrolling box: a 40-node tree shrunk to the panel is unreadable.
         self.h_tree.content = f'<div data-testid="tree" class="iil-tree-box">{svg}</div>'
 
@@ -599,17 +548,6 @@ class Studio:
             + "".join(rows) + "</table>"
         )
 
-    def _refresh_node_list(self) -> None:
-        reward = self.pending if self.pending is not None else self.reward
-        if reward is None:
-            return
-        old = self.h_node.value
-        self._entries = node_list(reward, self.inputs)
-        options = [e.option for e in self._entries]
-        self.h_node.options = options
-        self.h_node.value = old if old in options else options[0]
-        self._on_select()
-
     def _refresh_explain(self) -> None:
         self._mark("explain")
 
@@ -637,115 +575,15 @@ class Studio:
         except RewardError:
             pass
 
-    # -- the editor ------------------------------------------------------------------------
+    # -- commands to training ------------------------------------------------------------
 
-    def _on_select(self) -> None:
-        with self.lock:
-            entry = self._selected()
-            reward = self.pending if self.pending is not None else self.reward
-            if entry is None or reward is None:
-                return
-            self.h_node_info.content = f"`{entry.target} {entry.path}` · {entry.kind} · **{html.escape(entry.label)}**"
-            is_const = entry.kind == "const"
-            self.h_const.visible = self.h_set_const.visible = self.h_lock.visible = is_const
-            if is_const:
-                node = edits.get_tree(reward, entry.target).subtree(parse_path(entry.path))
-                self.h_const.value = repr(float(node.tokens[0].value))
-                self.h_lock.value = f"{entry.target}/{entry.path}" in self.locks
-            ops = []
-            if entry.kind == "op":
-                try:
-                    ops = edits.compatible_operators(reward, entry.target, entry.path)
-                except RewardError:
-                    ops = []
-            self.h_op.visible = self.h_set_op.visible = bool(ops)
-            if ops:
-                self.h_op.options = ops
-                self.h_op.value = ops[0]
-            self._refresh_tree()
-
-    def _on_lock(self) -> None:
-        entry = self._selected()
-        if entry is None or entry.kind != "const":
-            return
-        key = f"{entry.target}/{entry.path}"
-        (self.locks.add if self.h_lock.value else self.locks.discard)(key)
-
-    def _edit(self, kind: str, event: Any = None) -> None:
-        """Make an edit of the selected node into the pending reward and preview it."""
-        with self.lock:
-            entry = self._selected()
-            base = self.pending if self.pending is not None else self.reward
-            if entry is None or base is None:
-                return
-            author = self._author(event)
-            text = ""
-            try:
-                if kind == "set_constant":
-                    result = edits.set_constant(base, entry.target, entry.path, _constant(self.h_const.value),
-                                                inputs=self.inputs, author=author)
-                elif kind == "change_operator":
-                    result = edits.change_operator(base, entry.target, entry.path, self.h_op.value,
-                                                   inputs=self.inputs, author=author)
-                elif kind == "replace_subtree":
-                    text = self.h_expr.value
-                    result = edits.replace_subtree(base, entry.target, entry.path, text, inputs=self.inputs,
-                                                   author=author)
-                elif kind == "prune":
-                    result = edits.prune(base, entry.target, entry.path, inputs=self.inputs, author=author)
-                else:
-                    text = self.h_wrap_expr.value
-                    result = edits.wrap(base, entry.target, entry.path, self.h_wrap_op.value, [text],
-                                        inputs=self.inputs, author=author)
-            except (RewardError, ValueError) as exc:
-                position = getattr(exc, "position", None)
-                message = getattr(exc, "message", None) or str(exc)
-                self.h_error.content = error_html(message, text, position)
-                return
-            self.h_error.content = ""
-            self.pending = result.reward
-            self.pending_records.append(result.record.to_dict())
-            self._preview()
-            self._refresh_node_list()
-
-    def _preview(self) -> None:
-        """R, disagreement, learned vs expert cost and value distributions, before and after."""
-        pending, current = self.pending, self.reward
-        self.h_apply.disabled = self.h_discard.disabled = pending is None
-        if pending is None or current is None:
-            self.h_preview.content = ""
-            self.h_scatter.visible = self.h_hist.visible = False
-            return
-        self._load_dataset()
-        if self.dataset is None:
-            self.h_preview.content = "<p>No cost dataset yet to preview on.</p>"
-            return
-        X, cost = self.dataset
-        before, after = evaluate(current, X), evaluate(pending, X)
-        mb, ma = fit_metrics(before, cost), fit_metrics(after, cost)
-        self.h_preview.content = (
-            '<table data-testid="preview" class="iil-table"><tr><th></th><th>now</th><th>edited</th></tr>'
-            f"<tr><td>R</td><td>{mb.r:.4f}</td><td><b>{ma.r:.4f}</b></td></tr>"
-            f"<tr><td>RMSE</td><td>{mb.rmse:.4g}</td><td><b>{ma.rmse:.4g}</b></td></tr>"
-            f"<tr><td>disagreement</td><td>{mb.disagreement:.1%}</td><td><b>{ma.disagreement:.1%}</b></td></tr>"
-            f"</table><div class='iil-small'>on {len(cost)} transitions of the cost dataset</div>"
-        )
-        idx = np.random.default_rng(0).permutation(len(cost))[:1500]
-        sc = _figure("Learned vs expert cost")
-        sc.add_trace(go.Scattergl(x=cost[idx], y=before[idx], mode="markers", name="now", marker=dict(size=3, opacity=0.5)))
-        sc.add_trace(go.Scattergl(x=cost[idx], y=after[idx], mode="markers", name="edited", marker=dict(size=3, opacity=0.5)))
-        sc.update_xaxes(title_text="expert cost c")
-        sc.update_yaxes(title_text="tree value x(s, a)")
-        self.h_scatter.figure = sc
-        hist = _figure("Reward values")
-        hist.add_trace(go.Histogram(x=before, name="now", opacity=0.6, nbinsx=40))
-        hist.add_trace(go.Histogram(x=after, name="edited", opacity=0.6, nbinsx=40))
-        hist.update_layout(barmode="overlay")
-        self.h_hist.figure = hist
-        self.h_scatter.visible = self.h_hist.visible = True
-
-    def _alert(self, message: str) -> None:
-        self.h_error.content = self.h_alert.content = error_html(message)
+    def _alert(self, message: str, page: int | None = None) -> None:
+        """Show ``message`` under the training controls (every page) and, when it answers
+        page ``page``, in that page's editor too."""
+        self.h_alert.content = error_html(message)
+        editor = self.editors.get(page) if page is not None else None
+        if editor is not None:
+            editor.show_error(message)
 
     def _pause(self) -> None:
         if self._send(Pause()) and self.stage in ("expert cost", "discovery"):
@@ -753,60 +591,66 @@ class Studio:
             self._pause_notice = error_html(f"pause requested: it takes effect when the {self.stage} stage ends")
             self.h_alert.content = self._pause_notice
 
-    def _send(self, command: Any) -> bool:
+    def _send(self, command: Any, page: int | None = None) -> bool:
         if self.process is None or not self.process.alive:
-            self._alert("training is not running; nothing can be sent to it")
+            self._alert("training is not running; nothing can be sent to it", page)
             return False
+        if isinstance(command, SwapReward):
+            self._swap_page = page
         self.process.send(command)
         return True
 
-    def apply(self, event: Any = None) -> None:
-        """Send the pending edit to training as the next reward version.
+    def apply(self, page: int | None = None) -> bool:
+        """Send the pending edit of page ``page`` to training as the next reward version,
+        under that page's name and with its locks.
 
-        :param event: the click that asked for it; its page's name is the author.
+        :param page: the viser client id of the page whose Apply was clicked; ``None``: the
+            edit of Python callers (:meth:`edit_state`).
+        :return: whether it was sent (``False``: nothing pending, or training not running).
+        :raises RewardError: if a part of the tree made of constants only overflows float64
+            (such a tree can only produce clipped values), naming that part.
         """
         with self.lock:
-            if self.pending is None:
-                return
-            locks = tuple(k for k in sorted(self.locks) if self._is_const(self.pending, k))
-            command = SwapReward(self.pending, "edit", self._author(event), "", tuple(self.pending_records), locks,
+            state = self.edit_state(page)
+            if state.pending is None:
+                return False
+            refused = refusal(check_values(state.pending, None, self.inputs))
+            if refused:
+                raise RewardError(refused)
+            command = SwapReward(state.pending, "edit", state.author, "", tuple(state.records), state.sent_locks(),
                                  base_version=self.version)
-            if self._send(command):
-                self.applied_at[self.version + 1] = time.perf_counter()
-                self._applied = self.pending
+            if not self._send(command, page):
+                return False
+            self.applied_at[self.version + 1] = time.perf_counter()
+            state.applied = state.pending
+            return True
 
-    def discard(self) -> None:
-        """Drop the pending edit."""
+    def discard(self, page: int | None = None) -> None:
+        """Drop the pending edit of page ``page`` (``None``: of Python callers), no other's."""
         with self.lock:
-            self.pending, self.pending_records = None, []
-            self._preview()
-            self._refresh_node_list()
-            self._refresh_tree()
+            editor = self.editors.get(page) if page is not None else None
+            if editor is not None:
+                editor.discard()
+            else:
+                self.edit_state(page).discard()
 
-    def undo(self, event: Any = None) -> None:
-        """Put the previous version back in force (as a new version, source ``undo``)."""
+    def undo(self, page: int | None = None) -> None:
+        """Put the previous version back in force (as a new version, source ``undo``),
+        under the name of page ``page`` (``None``: of Python callers)."""
         with self.lock:
             if not self.undo_stack:
                 return
-            self._send(SwapReward(self.undo_stack[-1], "undo", self._author(event), f"undo of version {self.version}",
-                                  base_version=self.version))
+            self._send(SwapReward(self.undo_stack[-1], "undo", self.edit_state(page).author,
+                                  f"undo of version {self.version}", base_version=self.version), page)
 
-    def redo(self, event: Any = None) -> None:
-        """Put the last undone version back in force (source ``redo``)."""
+    def redo(self, page: int | None = None) -> None:
+        """Put the last undone version back in force (source ``redo``), under the name of
+        page ``page`` (``None``: of Python callers)."""
         with self.lock:
             if not self.redo_stack:
                 return
-            self._send(SwapReward(self.redo_stack[-1], "redo", self._author(event), "redo",
-                                  base_version=self.version))
-
-    @staticmethod
-    def _is_const(reward: Reward, key: str) -> bool:
-        target, _, path = key.partition("/")
-        try:
-            node = edits.get_tree(reward, target).subtree(parse_path(path))
-        except (RewardError, IndexError, ValueError):
-            return False
-        return len(node) == 1 and isinstance(node.tokens[0], Const)
+            self._send(SwapReward(self.redo_stack[-1], "redo", self.edit_state(page).author, "redo",
+                                  base_version=self.version), page)
 
     # -- lifetime --------------------------------------------------------------------------
 
@@ -828,6 +672,8 @@ class Studio:
         """Stop the pump, the player and the web server (training is stopped by the caller)."""
         self._running = False
         self._pump.join(2)
+        # A drawing still under way would write to the stopped server's elements.
+        self._drawer.join(2)
         self.player.close()
         self.server.stop()
 
