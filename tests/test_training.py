@@ -400,6 +400,11 @@ def test_a_killed_run_resumes_from_its_checkpoint_without_repeating_epochs(tmp_p
     assert steps == sorted(set(steps)) and steps[-1] >= 2048
     # The resumed run logs the epochs the whole one did, each once.
     assert steps == [r["step"] for r in loop.session.metrics()]
+    # The earlier part's curves past step 768 cannot be cut: the new part says they are trained again.
+    rerun = Path(sys.executable).with_name("rerun")
+    out = subprocess.run([str(rerun), "rrd", "print", "-vvv", str(session.recording_parts()[-1])],
+                         capture_output=True, text=True, timeout=120)
+    assert "resumed from the checkpoint at step 768" in out.stdout
 
 
 def test_discarding_metrics_moves_rows_and_keeps_the_rest(tmp_path):
