@@ -244,8 +244,9 @@ class Studio:
             self.h_episode.on_update(lambda _: self._on_episode())
             self.player = RolloutPlayer(self.server, self.mj_model, dt=self.dt, gui=gui, on_frame=self._on_frame)
             self.h_branches = gui.add_plotly(plot_figure("Branch contributions to b"), aspect=1.4)
-        self._edit_tab = tabs.add_tab("Edit", viser.Icon.PENCIL)
-        with self._edit_tab:
+        #: The shared Edit tab, where each page's editor places its elements (for that page only).
+        self.edit_tab = tabs.add_tab("Edit", viser.Icon.PENCIL)
+        with self.edit_tab:
             gui.add_markdown("Your own editor: other open pages see the versions you apply, not your pending edit.")
         with tabs.add_tab("Explain", viser.Icon.INFO_CIRCLE):
             self.h_explain = gui.add_markdown("No reward yet.")
@@ -258,7 +259,7 @@ class Studio:
         # sits in the shared Edit tab. A tab's ``with`` block is one context at a time:
         # the Studio's lock keeps two pages connecting at once from entering it together.
         with self.lock:
-            with self._edit_tab:
+            with self.edit_tab:
                 page = EditorPage(self, client)
             if client.client_id not in self.server.get_clients():
                 return  # the page closed while its editor was being built

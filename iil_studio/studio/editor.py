@@ -421,8 +421,11 @@ class EditorPage:
         self.h_error = gui.add_html("")
         self.h_warning = gui.add_html("")
         self.h_preview = gui.add_html("")
-        self.h_scatter = gui.add_plotly(plot_figure("Learned vs expert cost"), aspect=1.2, visible=False)
-        self.h_hist = gui.add_plotly(plot_figure("Reward values"), aspect=1.6, visible=False)
+        # The preview's charts are made at the page's first preview: its first plotly element
+        # sends plotly.min.js (4.6 MB) to the page, which a page that never edits need not load.
+        self._gui = gui
+        self.h_scatter: viser.GuiPlotlyHandle | None = None
+        self.h_hist: viser.GuiPlotlyHandle | None = None
         self.h_apply = gui.add_button("Apply", color="green", disabled=True)
         self.h_discard = gui.add_button("Discard", disabled=True)
         self.h_undo = gui.add_button("Undo", icon=viser.Icon.ARROW_BACK_UP)
@@ -591,7 +594,8 @@ class EditorPage:
         if pending is None or current is None:
             self.h_apply.disabled = True
             self.h_preview.content = self.h_warning.content = ""
-            self.h_scatter.visible = self.h_hist.visible = False
+            if self.h_scatter is not None and self.h_hist is not None:
+                self.h_scatter.visible = self.h_hist.visible = False
             return
         studio.load_dataset()
         dataset = studio.dataset
@@ -624,11 +628,19 @@ class EditorPage:
                                       marker=dict(size=3, opacity=0.5)))
         sc.update_xaxes(title_text="expert cost c")
         sc.update_yaxes(title_text="tree value x(s, a)")
-        self.h_scatter.figure = sc
         hist = plot_figure("Reward values")
         hist.add_trace(go.Histogram(x=before, name="now", opacity=0.6, nbinsx=40))
         hist.add_trace(go.Histogram(x=after, name="edited", opacity=0.6, nbinsx=40))
         hist.update_layout(barmode="overlay")
+        if self.h_scatter is None or self.h_hist is None:
+            # Under the preview table, before Apply: viser orders elements by number, and
+            # the elements made at connection took consecutive whole numbers.
+            order = float(self.h_preview.order)
+            with self.studio.edit_tab:  # the Studio's lock is held: no other page is inside it
+                self.h_scatter = self._gui.add_plotly(sc, aspect=1.2, order=order + 0.3)
+                self.h_hist = self._gui.add_plotly(hist, aspect=1.6, order=order + 0.6)
+            return
+        self.h_scatter.figure = sc
         self.h_hist.figure = hist
         self.h_scatter.visible = self.h_hist.visible = True
 
