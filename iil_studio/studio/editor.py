@@ -47,14 +47,13 @@ from iil_studio.symbolic.tree import (
     Tree,
     Var,
     format_path,
-    parse_path,
 )
 
 if TYPE_CHECKING:
     from iil_studio.studio.app import Studio
     from iil_studio.training.loop import NewRewardVersion
 
-__all__ = ["EditState", "EditorPage", "ValueCheck", "changed_at", "check_values", "constant_at", "error_html", "held_locks",
+__all__ = ["EditState", "EditorPage", "ValueCheck", "changed_at", "check_values", "error_html", "held_locks",
            "notice_html", "parse_constant", "plot_figure", "refusal"]
 
 #: The largest float32; the refit search evaluates trees in float32, where beyond it is inf.
@@ -90,19 +89,6 @@ def parse_constant(text: str) -> float:
 
 
 # -- locks -------------------------------------------------------------------------------------
-
-
-def constant_at(reward: Reward, key: str) -> float | None:
-    """The value of the constant at ``key`` (``"lo:3/root.0.0"``), or ``None`` where the
-    reward holds no constant there (no such tree or node, or another kind of node)."""
-    target, _, path = key.partition("/")
-    try:
-        node = edits.get_tree(reward, target).subtree(parse_path(path))
-    except (RewardError, IndexError, KeyError, ValueError):
-        return None
-    if len(node) == 1 and isinstance(node.tokens[0], Const):
-        return float(node.tokens[0].value)
-    return None
 
 
 def _under(key: str, touched: str) -> bool:
@@ -146,7 +132,7 @@ def held_locks(locks: dict[str, float], reward: Reward, touched: Sequence[str] =
     kept: dict[str, float] = {}
     dropped: list[str] = []
     for key, value in sorted(locks.items()):
-        if not any(_under(key, t) for t in touched) and constant_at(reward, key) == value:
+        if not any(_under(key, t) for t in touched) and edits.constant_at(reward, key) == value:
             kept[key] = value
         else:
             dropped.append(key)
@@ -338,7 +324,7 @@ class EditState:
 
     def set_lock(self, key: str, reward: Reward, on: bool) -> None:
         """Lock (or unlock) the constant at ``key`` of ``reward`` at its present value."""
-        value = constant_at(reward, key)
+        value = edits.constant_at(reward, key)
         if on and value is not None:
             self.locks[key] = value
         else:
@@ -398,7 +384,7 @@ class EditorPage:
         # silently unlock what someone else locked.
         self.state = EditState()
         if reward is not None and studio.versions:
-            seeded = {k: v for k in studio.versions[-1].locked if (v := constant_at(reward, k)) is not None}
+            seeded = {k: v for k in studio.versions[-1].locked if (v := edits.constant_at(reward, k)) is not None}
             self.state.locks = seeded
         self._entries: list[NodeEntry] = []
         gui = client.gui
@@ -495,7 +481,7 @@ class EditorPage:
             is_const = entry.kind == "const"
             self.h_const.visible = self.h_set_const.visible = self.h_lock.visible = is_const
             if is_const:
-                value = constant_at(reward, entry.key)
+                value = edits.constant_at(reward, entry.key)
                 self.h_const.value = repr(value)
                 self.h_lock.value = entry.key in self.state.locks
             ops = []

@@ -129,6 +129,19 @@ def get_tree(reward: Reward, target: Target | str) -> Tree:
     return reward
 
 
+def constant_at(reward: Reward, key: str) -> float | None:
+    """The value of the constant at ``key`` (``"lo:3/root.0.0"``, a lock's key), or ``None``
+    where the reward holds no constant there (no such tree or node, or another kind of node)."""
+    target, _, path = str(key).partition("/")
+    try:
+        node = get_tree(reward, target).subtree(_as_path(path))
+    except (RewardError, IndexError, KeyError, ValueError):
+        return None
+    if len(node) == 1 and isinstance(node.tokens[0], Const):
+        return float(node.tokens[0].value)
+    return None
+
+
 def _n_inputs(reward: Reward, inputs: InputSpace | None) -> int | None:
     if isinstance(reward, HierarchicalReward) and reward.n_inputs is not None:
         return reward.n_inputs

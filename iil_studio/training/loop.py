@@ -720,15 +720,13 @@ class TrainingLoop:
     @staticmethod
     def _parse_locks(reward: Reward, keys: tuple[str, ...]) -> list[tuple[str, str]]:
         """``"target/path"`` keys of constants of ``reward``, checked."""
-        from iil_studio.symbolic.edits import Target, get_tree
-        from iil_studio.symbolic.tree import Const, parse_path
+        from iil_studio.symbolic.edits import constant_at
 
         out = []
         for key in keys:
-            target, _, path = str(key).partition("/")
-            node = get_tree(reward, Target.parse(target)).subtree(parse_path(path))
-            if len(node) != 1 or not isinstance(node.tokens[0], Const):
+            if constant_at(reward, key) is None:
                 raise RewardError(f"only constants can be locked; {key} is not a constant")
+            target, _, path = str(key).partition("/")
             out.append((target, path))
         return out
 
@@ -994,21 +992,16 @@ class TrainingLoop:
         """Keep the constants a person locked: set each locked node of the refit tree back
         to the locked value. A refit that removed a locked node is not taken: the tree in
         force stays (the note says so)."""
-        from iil_studio.symbolic.edits import get_tree, set_constant
-        from iil_studio.symbolic.tree import Const, parse_path
+        from iil_studio.symbolic.edits import constant_at, set_constant
 
         assert self.reward is not None
         out = found
         for target, path in self.locks:
-            want = get_tree(self.reward, target).subtree(parse_path(path))
-            try:
-                have = get_tree(out, target).subtree(parse_path(path))
-            except (RewardError, IndexError):
-                have = None
-            if have is None or len(have) != 1 or not isinstance(have.tokens[0], Const):
+            want = constant_at(self.reward, f"{target}/{path}")  # a constant: checked when locked
+            if want is None or constant_at(out, f"{target}/{path}") is None:
                 return self.reward, (f"the refit removed locked constant {target}/{path}; "
                                      f"the edited tree stays in force")
-            out = set_constant(out, target, path, want.tokens[0].value, inputs=self.inputs).reward
+            out = set_constant(out, target, path, want, inputs=self.inputs).reward
         return out, f"locked constants kept: {', '.join(self.lock_keys())}"
 
     # -- stage 3 bookkeeping ---------------------------------------------------------------
