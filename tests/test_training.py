@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -195,6 +196,13 @@ def test_metrics_and_rollouts_know_their_reward_version(trained):
     assert [r["step"] for r in rows] == sorted(r["step"] for r in rows)
     for key in ("task_return", "augmented_return", "R", "RMSE", "disagreement", "fps", "reward_version"):
         assert key in rows[-1], key
+    # PPO's update diagnostics: none before the first update, then the update before each row.
+    assert not any(k.startswith("train/") for k in rows[0])
+    for row in rows[1:]:
+        for key in ("train/approx_kl", "train/clip_fraction", "train/value_loss", "train/entropy_loss",
+                    "train/explained_variance", "train/std"):
+            assert math.isfinite(row[key]), (row["epoch"], key)
+    assert len({r["train/value_loss"] for r in rows[1:]}) == len(rows) - 1  # a new update each epoch
     snaps = log.of(RolloutSnapshot)
     assert snaps and snaps[-1].path is not None and snaps[-1].path.exists()
     snap = snaps[-1]

@@ -1062,6 +1062,7 @@ class TrainingLoop:
             values["augmented_return"] = float(np.mean(self._episode_returns))
             self._episode_returns = []
         values.update(self.fit)
+        values.update(self._update_diagnostics())
         if self.reward_wrappers:
             values["bonus_std"] = self.reward_wrappers[0].bonus_std
             values["guarded_rewards"] = sum(w.guarded_rewards for w in self.reward_wrappers)
@@ -1072,6 +1073,18 @@ class TrainingLoop:
         if self._recording is not None:
             self._recording.metrics(step, values)
         self._emit(Metrics(step, values))
+
+    def _update_diagnostics(self) -> dict[str, float]:
+        # SB3 records each update's diagnostics (approx_kl, clip_fraction, entropy_loss,
+        # value_loss, explained_variance, std, ...) in its logger and clears them at the dump
+        # that follows the next rollout; at a rollout's end they are still there, so this
+        # epoch's row carries the update made on the rollout before it: what a fall in the
+        # return can be read against.
+        logger = getattr(self.model, "_logger", None)
+        logged = getattr(logger, "name_to_value", None) or {}
+        return {name: float(v) for name, v in logged.items()
+                if name.startswith("train/") and isinstance(v, int | float | np.number) and not isinstance(v, bool)
+                and math.isfinite(float(v))}
 
     def node_values(self, rollout: Rollout) -> tuple[np.ndarray | None, np.ndarray | None, tuple[str, ...]]:
         """A rollout's b per step, each step's from the version in force when it ran (NaN
