@@ -823,6 +823,17 @@ def test_train_command_creates_and_resumes(tmp_path):
     assert Session.open("cli", tmp_path).metrics()[-1]["step"] >= 3072
 
 
+def test_train_command_prints_the_session_path_whole(tmp_path, capsys):
+    from iil_studio.cli import main
+
+    # Longer than a console line, and with what rich would read as markup.
+    root = tmp_path / ("a-folder-name-long-enough-to-pass-eighty-columns-" * 2) / "[red]runs[/]"
+    assert main(["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "p",
+                 "--sessions-dir", str(root), "--quiet"]) == 0
+    err = capsys.readouterr().err
+    assert f"session {root / 'p'} ·" in err and err.rstrip().endswith(f"; session {root / 'p'}")
+
+
 def test_train_refuses_unusable_demonstrations_before_making_a_session(tmp_path, capsys):
     from iil_studio.cli import main
     from iil_studio.demonstrations import bundled_demonstrations

@@ -283,7 +283,7 @@ def run(args: argparse.Namespace) -> int:
     from iil_studio.training.session import Session
 
     torch.set_num_threads(1)
-    console = Console(stderr=True)
+    console = Console(stderr=True, soft_wrap=True)  # paths stay whole on one line, for copying
     envs = _grid_list("--envs", args.envs, str)
     methods = _grid_list("--methods", args.methods, str)
     seeds = _grid_list("--seeds", args.seeds, seed_int)

@@ -140,14 +140,15 @@ def run(args: argparse.Namespace) -> int:
     """Train (or resume) a session until its step budget is spent or Ctrl-C."""
     import torch
     from rich.console import Console
+    from rich.markup import escape
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from iil_studio.training.loop import Finished, Metrics, NewRewardVersion, StageChanged, Stop
 
     torch.set_num_threads(1)
     session, loop = open_or_create(args, "train")
-    console = Console(stderr=True)
-    console.print(f"session [bold]{session.folder}[/] · {loop.config.env} · {loop.method.label} · "
+    console = Console(stderr=True, soft_wrap=True)  # paths stay whole on one line, for copying
+    console.print(f"session [bold]{escape(str(session.folder))}[/] · {loop.config.env} · {loop.method.label} · "
                   f"{loop.config.steps} steps")
     bar = Progress(TextColumn("{task.fields[stage]:<12}"), BarColumn(), MofNCompleteColumn(),
                    TextColumn("{task.fields[info]}"), TimeElapsedColumn(), console=console, disable=args.quiet)
@@ -164,7 +165,7 @@ def run(args: argparse.Namespace) -> int:
         elif isinstance(event, NewRewardVersion):
             r = event.fit.get("R")
             console.print(f"reward v{event.version} ({event.source}{f', R {r:.4f}' if r is not None else ''}): "
-                          f"{event.infix}")
+                          f"{escape(event.infix)}")
         elif isinstance(event, Finished):
             bar.update(task, completed=event.step)
 
@@ -188,5 +189,5 @@ def run(args: argparse.Namespace) -> int:
     rows = session.metrics()
     ret = rows[-1].get("task_return") if rows else None
     console.print(f"{reason} at step {loop.step}; reward version {loop.version}; last task return "
-                  f"{'none yet' if ret is None else f'{ret:.1f}'}; session {session.folder}")
+                  f"{'none yet' if ret is None else f'{ret:.1f}'}; session {escape(str(session.folder))}")
     return 0
