@@ -66,8 +66,10 @@ class FloorWrapper(gym.Wrapper):
         info["task_reward"] = task_reward
         info["symbolic_bonus"] = b
         info["reward_version"] = 0
-        info["symbolic_nonfinite"] = nonfinite
-        info["reward_guarded"] = guarded
+        if nonfinite:
+            info["symbolic_nonfinite"] = nonfinite
+        if guarded:
+            info["reward_guarded"] = True
         return obs, reward, terminated, truncated, info
 
 

@@ -145,8 +145,10 @@ def test_no_non_finite_reward_or_observation_ever(reward, sanitises):
         assert np.isfinite(r) and isinstance(r, float)
         assert np.all(np.isfinite(obs[2:])) and np.all(np.abs(obs[2:]) <= env.value_bound)
         assert np.isfinite(info["symbolic_bonus"])
-        assert info["reward_guarded"] == (not np.isfinite(info["task_reward"]))
-        sanitised += info["symbolic_nonfinite"]
+        # Each flag is there only on the steps that raise it.
+        assert info.get("reward_guarded", False) == (not np.isfinite(info["task_reward"]))
+        assert info.get("symbolic_nonfinite", 1) > 0
+        sanitised += info.get("symbolic_nonfinite", 0)
         if terminated or truncated:
             obs, _ = env.reset()
     assert env.guarded_rewards > 0 and env.nonfinite_values == sanitised and (sanitised > 0) == sanitises
@@ -156,7 +158,7 @@ def test_no_non_finite_reward_or_observation_ever(reward, sanitises):
 def test_huge_bonus_is_clipped_before_the_statistics():
     env = _wrapped("n2(n2(n2(exp(80 + pole_angle))))", beta=1.0)
     for *_, reward, info in _rollout(env, 50):
-        assert info["symbolic_bonus"] > 1e270 and info["symbolic_nonfinite"] == 0
+        assert info["symbolic_bonus"] > 1e270 and "symbolic_nonfinite" not in info
         assert np.isfinite(reward) and abs(reward - info["task_reward"]) <= 10.0
     assert np.isfinite(env.bonus_std)
 

@@ -43,7 +43,7 @@ backpropagation through time truncated to the window, with ``h`` starting at zer
 ``window`` steps back.
 
 **Non-finite safety.** The evaluator replaces every NaN/inf node value by 0 and counts it
-(``info["symbolic_nonfinite"]``). A tree can still produce a huge finite value
+(``info["symbolic_nonfinite"]``, on the steps where it happens). A tree can still produce a huge finite value
 (``n2(n2(n2(exp(80))))`` is 8e277), which would overflow the running variance and, in
 float32, the network input; so the bonus is clipped to ``±value_bound`` before it enters
 the statistics, and so is every explanation value. The final reward is checked as well
@@ -442,9 +442,10 @@ class SymbolicRewardWrapper(gym.Wrapper):
     def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         """Step the task and add ``beta * b(s_t, a_t) / sigma`` to its reward.
 
-        ``info`` gains ``task_reward`` (``r_t``), ``symbolic_bonus`` (raw ``b_t``),
-        ``reward_version``, ``symbolic_nonfinite`` (values the evaluator sanitised) and
-        ``reward_guarded`` (the final reward was non-finite and replaced by 0).
+        ``info`` gains ``task_reward`` (``r_t``), ``symbolic_bonus`` (raw ``b_t``) and
+        ``reward_version``, and on the steps where they happen ``symbolic_nonfinite`` (values
+        the evaluator sanitised, absent when none was) and ``reward_guarded`` (``True``: the
+        final reward was non-finite and replaced by 0; absent otherwise).
         """
         obs, task_reward, terminated, truncated, info = self.env.step(action)
         # One compiled call per step: see "Cost" in the module docstring. The direct call
@@ -470,15 +471,18 @@ class SymbolicRewardWrapper(gym.Wrapper):
         else:
             reward, b, nonfinite, guarded = (self._direct_step if direct else _step)(
                 self._meta, self._f, act, obs, task_reward, terminated or truncated)
-        if nonfinite:
-            self.nonfinite_values += nonfinite
-        if guarded:
-            self.guarded_rewards += 1
         info["task_reward"] = task_reward
         info["symbolic_bonus"] = b
         info["reward_version"] = self.version
-        info["symbolic_nonfinite"] = nonfinite
-        info["reward_guarded"] = guarded
+        # The two flags only on the steps that raise them, as SB3's Monitor adds "episode"
+        # only at an episode's end: two more keys on every step cost more than the rest of
+        # the info (a dict of a cheap task's one key outgrows its table at the sixth).
+        if nonfinite:
+            self.nonfinite_values += nonfinite
+            info["symbolic_nonfinite"] = nonfinite
+        if guarded:
+            self.guarded_rewards += 1
+            info["reward_guarded"] = True
         return obs, reward, terminated, truncated, info
 
 
