@@ -242,6 +242,17 @@ def test_float32_overflow_of_inputs_and_constants_is_sanitised() -> None:
     assert BatchEvaluator(X, np.float64).evaluate([tree]).nonfinite[0] == 0
 
 
+def test_float32_trigonometry_of_huge_arguments_stays_bounded() -> None:
+    # Beyond |x| ~ 1e9 float32's sine is meaningless, but it must stay a sine: the reduction
+    # once left 1e15 at x = 1e20, and sin/cos came out as -1e16, inf or NaN, uncounted.
+    X = np.array([[1e9], [1e17], [-1e20], [1e30], [3e38], [40.0], [60.0], [100.0]])
+    trees = [Tree.from_prefix(p) for p in ("sin s0", "cos s0", "tan s0", "sin exp s0", "cos exp s0")]
+    res = BatchEvaluator(X, np.float32).evaluate(trees)
+    assert np.isfinite(res.values).all()
+    assert np.abs(res.values[[0, 1, 3, 4]]).max() <= 1.0
+    assert res.nonfinite[[0, 1, 3, 4]].sum() == 0
+
+
 def test_nonfinite_counts_match_between_repeats(trees: list[Tree]) -> None:
     X = np.random.default_rng(8).standard_normal((500, Q)) * 1e3
     X[::7, 2] = np.nan

@@ -202,10 +202,14 @@ def _log32(x):
 def _reduce_pio2(x):
     # x = j * pi/2 + r with |r| <= pi/4. The reduction runs in float64 (Cody-Waite, two
     # parts of pi/2) so r keeps float32 accuracy up to |x| ~ 1e9; beyond that a float32
-    # argument is itself too coarse for its sine to mean anything.
+    # argument is itself too coarse for its sine to mean anything, but j * pi/2 is no
+    # longer exact and r can come out anywhere (1e15 at x = 1e20): the clamp keeps the
+    # polynomials on their interval, so sin, cos and tan stay bounded and finite (no
+    # effect below 1e9, and a min/max keeps the loop vectorised where a branch would not).
     xd = np.float64(x)
     j = np.floor(xd * 0.63661977236758134308 + 0.5)
-    r = np.float32((xd - j * 1.57079632673412561417e00) - j * 6.07710050650619224932e-11)
+    r = (xd - j * 1.57079632673412561417e00) - j * 6.07710050650619224932e-11
+    r = np.float32(min(max(r, -0.78539816339744831), 0.78539816339744831))
     # The quadrant is a float32 (half the vector work of a float64; exact for |x| < 2.6e7)
     # and not an integer: converting a huge j to an integer is undefined.
     jf = np.float32(j)
