@@ -56,7 +56,8 @@ def test_target_text_round_trip():
     assert targets(HIER) == [Target("hi"), Target("lo", 1), Target("lo", 2)]
 
 
-@pytest.mark.parametrize("text", ["lo", "lo:", "lo:x", "lo:-1", "LO:1", "mid", "hi:1", ""])
+# '²' and '①' pass str.isdigit, but int() cannot read them.
+@pytest.mark.parametrize("text", ["lo", "lo:", "lo:x", "lo:-1", "LO:1", "mid", "hi:1", "", "lo:\u00b2", "lo:\u2460"])
 def test_malformed_target(text):
     with pytest.raises(RewardError, match="target"):
         Target.parse(text)
@@ -130,6 +131,10 @@ def test_set_constant_tuple_path_int_value_and_lo_tree():
         ("root.1.0.0", 1.0, "no node at root.1.0.0"),
         ("1.0", 1.0, "malformed node path '1.0'"),
         ((1, -1), 1.0, "malformed node path"),
+        ("root.\u00b2", 1.0, "malformed node path 'root.\u00b2'"),
+        pytest.param(
+            "root.1.0", 10**400, "the value must be finite, got an integer too large for a float", id="huge-int"
+        ),
     ],
 )
 def test_set_constant_errors(path, value, problem):
@@ -464,9 +469,21 @@ def test_record_round_trip_and_validation():
         ({**data, "timestamp": "yesterday"}, "not ISO 8601"),
         ({**data, "before": 3}, "field 'before' must be str"),
         ([data], "an edit record is an object"),
+        ({**data, "path": "root.\u2460"}, "malformed node path"),
     ]:
         with pytest.raises(RewardError, match=problem):
             EditRecord.from_dict(broken)
+
+
+def test_set_constant_record_needs_a_finite_value():
+    data = set_constant(FLAT, "tree", "root.1.0", 0.7).record.to_dict()
+    # JSON reads integers of any length and NaN: neither can become a constant.
+    for value in (10**400, float("nan"), float("inf")):
+        with pytest.raises(RewardError, match="'value' must be a finite float"):
+            EditRecord.from_dict({**data, "arguments": {"value": value}})
+    with pytest.raises(RewardError, match="constant must be finite, got an integer too large"):
+        Const(10**400)
+    assert Const(10**300).value == 1e300
 
 
 def test_replay_applies_the_same_edit_elsewhere():
@@ -563,6 +580,12 @@ def test_hierarchical_history_keeps_input_range():
         restored.apply(lambda r: replace_subtree(r, "lo:1", "root.0", "s4"))
 
 
+def test_history_inputs_must_agree_with_the_reward():
+    with pytest.raises(RewardError, match="the reward has 4 inputs but 2 input names are given"):
+        EditHistory(HIER, InputSpace(("a", "b")))
+    assert EditHistory(HIER, INPUTS).inputs == INPUTS
+
+
 @pytest.mark.parametrize(
     ("mutate", "problem"),
     [
@@ -573,6 +596,9 @@ def test_hierarchical_history_keeps_input_range():
         (lambda d: d["versions"][1].update(tree="add s0 x1"), "edit history version 1: reference x1"),
         (lambda d: d["versions"][2].update(tree="add s0 s9"), "version 2: input s9"),
         (lambda d: d.update(inputs=[1]), "'inputs' must be a list of names"),
+        (lambda d: d.update(n_inputs=10), "n_inputs 10 disagrees with its 4 input names"),
+        # Without n_inputs, every version is still checked against the input names.
+        (lambda d: (d.update(n_inputs=None), d["versions"][2].update(tree="add s7 0.5")), "version 2: input s7"),
         (lambda d: d["records"][0].update(kind="zap"), "unknown edit kind"),
     ],
 )

@@ -152,6 +152,12 @@ DAMAGED = [
     ("hier-field-in-tree", _edited(hi="x1"), "unknown field 'hi' in a 'tree' reward file"),
     ("duplicate-key", _GOOD[:-1] + b', "tree": "s0"}', "duplicate key 'tree'"),
     ("nan-literal", b'{"format": NaN}', "NaN is not valid JSON"),
+    # Past Python's 4300-digit limit for int(), which json.loads meets as a bare ValueError.
+    (
+        "huge-integer",
+        _GOOD.replace(b'"schema_version": 1', b'"schema_version": 1' + b"0" * 5000),
+        "a number of 5001 digits is too long for a reward file",
+    ),
     ("hi-missing", _edited("hierarchical", drop=("hi",)), "missing field 'hi'"),
     ("lo-not-list", _edited("hierarchical", lo="add s0 s1"), "field 'lo' must be an array of prefix strings"),
     ("lo-item-number", _edited("hierarchical", lo=["s0", 3]), "field 'lo' item 1 (x2) must be a prefix string"),
@@ -209,6 +215,21 @@ def test_valid_variants_of_the_damaged_list_load(tmp_path):
     assert load_reward(path).metadata == {}
 
 
+def test_loaded_surrogate_metadata_is_refused_on_save(existing):
+    # A "\ud800" escape is valid JSON and loads; saving it back is refused, the file kept.
+    path, _ = existing
+    data = json.loads(path.read_bytes())
+    data["metadata"] = {"note": "\ud800"}
+    path.write_text(json.dumps(data))
+    before = path.read_bytes()
+    loaded = load_reward(path)
+    assert loaded.metadata == {"note": "\ud800"}
+    with pytest.raises(RewardError, match="lone surrogate"):
+        save_reward(path, loaded.reward, loaded.inputs, loaded.metadata)
+    assert path.read_bytes() == before
+    _only_file(path)
+
+
 def test_missing_file_and_folder(tmp_path):
     with pytest.raises(RewardError, match=r"reward file .*nope\.json: no such file"):
         load_reward(tmp_path / "nope.json")
@@ -247,6 +268,8 @@ def _only_file(path) -> None:
         (FLAT, INPUTS, {"loss": float("nan")}, "metadata is not JSON-serialisable"),
         (FLAT, INPUTS, {"when": object()}, "metadata is not JSON-serialisable"),
         (FLAT, INPUTS, {1: "x"}, "metadata keys must be strings"),
+        # A non-UTF-8 file name decoded with os.fsdecode: json.dumps passes it, UTF-8 cannot encode it.
+        (FLAT, INPUTS, {"source": os.fsdecode(b"run\xff.csv")}, "lone surrogate '\\\\udcff'"),
         (FLAT, INPUTS, ["v1"], "metadata must be a mapping"),
         (FLAT, ("a", "b"), None, "inputs must be an InputSpace"),
         ("add s0 s1", INPUTS, None, "a reward is a Tree or a HierarchicalReward"),
@@ -258,6 +281,7 @@ def _only_file(path) -> None:
         "nan-meta",
         "object-meta",
         "int-key",
+        "surrogate-meta",
         "list-meta",
         "tuple-inputs",
         "str-reward",

@@ -304,7 +304,7 @@ ERROR_CASES = [
     ("!speed", 0, 0, "'!'"),
     ("speed < 1 < 2", 0, 10, "do not chain"),
     ("speed, 1", 0, 5, "',' outside"),
-    ("(" * 150 + "speed" + ")" * 150, 0, 100, "nested more than 100 levels"),
+    ("(" * 150 + "speed" + ")" * 150, 0, 101, "nested more than 100 levels"),
 ]
 
 
@@ -345,6 +345,34 @@ def test_malformed_text_without_input_names() -> None:
 def test_parse_rejects_non_text() -> None:
     with pytest.raises(RewardError, match="must be text"):
         parse(3)  # type: ignore[arg-type]
+
+
+def test_inputs_must_be_an_input_space() -> None:
+    # A list of names half works through list.index; it is refused whatever the text.
+    for call in (
+        lambda: parse("a + c", ["a", "b"]),  # type: ignore[arg-type]
+        lambda: parse("b", ["a", "b"]),  # type: ignore[arg-type]
+        lambda: parse("s0", ("a", "b")),  # type: ignore[arg-type]
+        lambda: to_infix(P("add s0 0.5"), ["a"]),  # type: ignore[arg-type]
+        lambda: to_sympy(P("add s0 0.5"), ["a"]),  # type: ignore[arg-type]
+    ):
+        with pytest.raises(RewardError, match="inputs must be an InputSpace or None, got (list|tuple)"):
+            call()
+
+
+def test_max_ref_must_be_an_integer() -> None:
+    with pytest.raises(RewardError, match="max_ref must be an integer .*got NoneType"):
+        parse("x1", max_ref=None)  # type: ignore[arg-type]
+    assert parse("x1", max_ref=np.int64(1)) == P("x1")
+
+
+def test_parse_reads_exactly_100_nested_levels() -> None:
+    for opening, closing, height in (("(", ")", 0), ("sin(", ")", 100), ("-", "", 100)):
+        assert parse(opening * 100 + "s0" + closing * 100).height == height
+        with pytest.raises(RewardError, match="nested more than 100 levels"):
+            parse(opening * 101 + "s0" + closing * 101)
+    deep = P("sin " * 100 + "s0")
+    assert parse(to_infix(deep)) == deep
 
 
 # -- sympy views ---------------------------------------------------------------------------
@@ -392,6 +420,27 @@ def test_sympy_form_of_explosive_trees_is_quick() -> None:
     simplified(Tree((Op("n2"),) * 35 + (Op("add"), Var(0), Var(1))))
     simplified(Tree((Op("n2"),) * 5 + (Op("add"),) * 9 + tuple(Var(j) for j in range(10))))
     assert time.perf_counter() - start < 5.0
+
+
+def test_trees_too_deep_for_sympy_give_a_reward_error() -> None:
+    # Within MAX_DEPTH, but sympy's recursion exhausts Python's stack (RecursionError before).
+    deep = P("log " * 199 + "s0")
+    for view in (to_sympy, to_latex, simplified, simplified_infix):
+        with pytest.raises(RewardError, match="nested too deeply for sympy"):
+            view(deep)
+    with pytest.raises(RewardError, match="nested too deeply for sympy"):
+        simplified_infix(P("log " * 100 + "s0"), timeout=0)  # sympy's printer fails here
+    # Equal at every sample (log reads |a|), and no proof can be tried.
+    assert equivalent(deep, P("log " * 199 + "neg s0"), timeout=0) is None
+
+
+def test_show_describes_a_tree_too_deep_for_sympy() -> None:
+    from iil_studio.symbolic.show import describe
+
+    text = describe(P("log " * 199 + "s0"), NAMES)
+    assert "latex:      (not attempted: the tree is nested too deeply for sympy (height 199))" in text
+    assert "simplified: (not attempted: the tree is nested too deeply for sympy" in text
+    assert "tokens 200, height 199" in text
 
 
 @settings(max_examples=60, deadline=None)

@@ -25,6 +25,7 @@ The edits:
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
@@ -81,7 +82,7 @@ class Target:
         if text in ("tree", "hi"):
             return cls(text)  # type: ignore[arg-type]
         head, sep, k = text.partition(":")
-        if head == "lo" and sep and k.isdigit():
+        if head == "lo" and sep and re.fullmatch(r"[0-9]+", k):
             return cls("lo", int(k))
         raise RewardError(f"malformed target {text!r}; expected 'tree', 'hi' or 'lo:k' such as 'lo:2'")
 
@@ -282,6 +283,9 @@ class EditRecord:
         for name, want in spec.items():
             if not isinstance(args[name], want) or isinstance(args[name], bool):
                 raise RewardError(f"{kind} record argument {name!r} has the wrong type: {args[name]!r}")
+        if kind == "set_constant" and not _finite(args["value"]):
+            # JSON reads NaN, Infinity and integers of any length; none can be a constant.
+            raise RewardError("set_constant record argument 'value' must be a finite float")
         Target.parse(data["target"])
         parse_path(data["path"])
         try:
@@ -352,6 +356,13 @@ def _parse_expression(text: Any, reward: Reward, target: Target, inputs: InputSp
 # -- the edits --------------------------------------------------------------------------
 
 
+def _finite(value: int | float) -> bool:
+    try:
+        return math.isfinite(value)
+    except OverflowError:  # an int beyond the float range
+        return False
+
+
 def set_constant(
     reward: Reward,
     target: Target | str,
@@ -370,8 +381,9 @@ def set_constant(
     """
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         bad = f"the value must be a number, got {type(value).__name__}"
-    elif not math.isfinite(value):
-        bad = f"the value must be finite, got {value!r}"
+    elif not _finite(value):
+        shown = "an integer too large for a float" if isinstance(value, int) else repr(value)
+        bad = f"the value must be finite, got {shown}"
     else:
         bad = ""
 
@@ -607,11 +619,17 @@ class EditHistory:
     :param start: the starting reward (validated).
     :param inputs: input names, used to parse typed expressions, write record text and
         check the input range.
+    :raises RewardError: if ``start`` is invalid, or is a hierarchical reward whose
+        ``n_inputs`` disagrees with ``inputs``.
     """
 
     def __init__(self, start: Reward, inputs: InputSpace | None = None) -> None:
+        n = _n_inputs(start, inputs)
+        if inputs is not None and n != inputs.size:
+            # to_dict would write both, and from_dict refuses them when they disagree.
+            raise RewardError(f"the reward has {n} inputs but {inputs.size} input names are given")
         self._inputs = inputs
-        self._versions: list[Reward] = [validate_reward(start, _n_inputs(start, inputs))]
+        self._versions: list[Reward] = [validate_reward(start, n)]
         self._records: list[EditRecord] = []
         self._position = 0
 
@@ -734,6 +752,11 @@ class EditHistory:
         if names is not None and (not isinstance(names, list) or not all(isinstance(x, str) for x in names)):
             raise RewardError("edit history 'inputs' must be a list of names or null")
         inputs = InputSpace(tuple(names)) if names is not None else None
+        if inputs is not None:
+            if n is not None and n != inputs.size:
+                raise RewardError(f"edit history n_inputs {n} disagrees with its {inputs.size} input names")
+            # Every version is checked against the names, as the constructor checks the start.
+            n = inputs.size
         decoded = []
         for i, v in enumerate(versions):
             if not isinstance(v, dict):

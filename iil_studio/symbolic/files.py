@@ -151,9 +151,15 @@ def _check_metadata(metadata: Mapping[str, Any] | None) -> dict[str, Any]:
         raise RewardError(f"metadata keys must be strings, got {bad_keys[0]!r}")
     try:
         # allow_nan=False: NaN/Infinity are not JSON and other tools would reject the file.
-        json.dumps(metadata, allow_nan=False)
+        text = json.dumps(metadata, allow_nan=False, ensure_ascii=False)
     except (TypeError, ValueError) as e:
         raise RewardError(f"metadata is not JSON-serialisable: {e}") from None
+    try:
+        # As save_reward writes it. Only a lone surrogate has no UTF-8 form: os.fsdecode of
+        # a non-UTF-8 file name makes one, and a loaded file may hold a "\ud800" escape.
+        text.encode("utf-8")
+    except UnicodeEncodeError as e:
+        raise RewardError(f"metadata holds a lone surrogate {e.object[e.start]!a}, which UTF-8 cannot encode") from None
     return dict(metadata)
 
 
@@ -299,6 +305,14 @@ def _reject_constant(name: str) -> Any:
     raise RewardError(f"{name} is not valid JSON")
 
 
+def _parse_int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        # int() refuses more digits than sys.get_int_max_str_digits() (4300 by default).
+        raise RewardError(f"a number of {len(text.lstrip('-'))} digits is too long for a reward file") from None
+
+
 def _parse_json(raw: bytes) -> Any:
     if not raw.strip():
         raise RewardError("the file is empty" if not raw else "the file holds only whitespace")
@@ -308,7 +322,9 @@ def _parse_json(raw: bytes) -> Any:
     except UnicodeDecodeError as e:
         raise RewardError(f"not UTF-8 text: byte 0x{raw[e.start]:02x} at offset {e.start} cannot be decoded") from None
     try:
-        return json.loads(text, object_pairs_hook=_reject_duplicates, parse_constant=_reject_constant)
+        return json.loads(
+            text, object_pairs_hook=_reject_duplicates, parse_constant=_reject_constant, parse_int=_parse_int
+        )
     except RecursionError:
         raise RewardError("the JSON nests too deeply to be a reward file") from None
     except json.JSONDecodeError as e:

@@ -32,11 +32,13 @@ def describe(reward: Reward, inputs: InputSpace | None, depth: int = 3) -> str:
     from iil_studio.symbolic.text import simplified_infix, to_infix, to_latex
 
     tree = as_tree(reward)
-    out = [f"infix:      {to_infix(tree, inputs)}", f"prefix:     {tree.prefix()}", f"latex:      {to_latex(tree, inputs)}"]
-    try:
-        out.append(f"simplified: {simplified_infix(tree, inputs)}")
-    except RewardError as exc:
-        out.append(f"simplified: (not attempted: {exc})")
+    out = [f"infix:      {to_infix(tree, inputs)}", f"prefix:     {tree.prefix()}"]
+    # Any tree the file format accepts is shown: a sympy view it is too deep for says so.
+    for label, view in (("latex:      ", to_latex), ("simplified: ", simplified_infix)):
+        try:
+            out.append(label + view(tree, inputs))
+        except RewardError as exc:
+            out.append(f"{label}(not attempted: {exc})")
     if isinstance(reward, HierarchicalReward):
         out.append(f"HI tree:    {to_infix(reward.hi, inputs)}")
         out += [f"LO x{k}:      {to_infix(lo, inputs)}" for k, lo in enumerate(reward.lo, start=1)]

@@ -32,9 +32,11 @@ first use only, so printing a tree stays cheap.
 from __future__ import annotations
 
 import atexit
+import contextlib
 import difflib
 import functools
 import math
+import operator
 import os
 import pickle
 import queue
@@ -43,7 +45,7 @@ import struct
 import subprocess
 import sys
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, BinaryIO, NamedTuple, TypeVar
 
@@ -73,6 +75,12 @@ def _fold(tree: Tree, leaf: Callable[[Token], _T], node: Callable[[str, list[_T]
 
 def _input_name(index: int, inputs: InputSpace | None) -> str:
     return inputs.name(index) if inputs is not None else f"s{index}"
+
+
+def _check_inputs(inputs: object) -> None:
+    # A list of names would half work: list.index raises where InputSpace.index gives None.
+    if inputs is not None and not isinstance(inputs, InputSpace):
+        raise RewardError(f"inputs must be an InputSpace or None, got {type(inputs).__name__}")
 
 
 def _usage(op: Operator) -> str:
@@ -120,11 +128,16 @@ def _print_node(name: str, args: list[_Printed]) -> _Printed:
 def to_infix(tree: Tree, inputs: InputSpace | None = None) -> str:
     """Print ``tree`` as readable infix text that :func:`parse` reads back to the same tree.
 
+    The exception is a tree whose text nests more than 100 levels deep (parentheses,
+    calls, signs): a tree may be 200 levels deep, and parse refuses such text.
+
     :param tree: the tree to print.
     :param inputs: names for the inputs; without it input ``j`` prints as ``s{j}``, and so
         does an input beyond ``inputs.size``.
     :return: the text, e.g. ``"greater_than(torso_height, 1.2) * (x1 - -0.5)"``.
+    :raises RewardError: if ``inputs`` is neither an InputSpace nor None.
     """
+    _check_inputs(inputs)
     return _fold(tree, lambda tok: _print_leaf(tok, inputs), _print_node).text
 
 
@@ -248,7 +261,9 @@ class _Parser:
         self.i = 0
         self.inputs = inputs
         self.max_ref = max_ref
-        self.depth = 0
+        # The whole expression is level 0: each parenthesis, call or sign it is nested in
+        # adds one, so "(" * 100 + "s0" + ")" * 100 is 100 levels deep.
+        self.depth = -1
 
     @property
     def tok(self) -> _Tok:
@@ -489,12 +504,18 @@ def parse(text: str, inputs: InputSpace | None = None, *, max_ref: int = 0) -> T
     :param max_ref: largest LO reference ``x_k`` allowed (the K of a HI tree; 0: none).
     :return: the tree.
     :raises RewardError: for malformed text, with ``position`` (0-based character offset)
-        and ``expected`` set.
+        and ``expected`` set; also if ``inputs`` is neither an InputSpace nor None, or
+        ``max_ref`` is not an integer.
     """
     if not isinstance(text, str):
         raise RewardError(f"an expression must be text, got {type(text).__name__}", position=0, expected="a string")
+    _check_inputs(inputs)
     try:
-        return Tree(_Parser(text, inputs, max(int(max_ref), 0)).parse())
+        k = operator.index(max_ref)
+    except TypeError:
+        raise RewardError(f"max_ref must be an integer (0: no LO references), got {type(max_ref).__name__}") from None
+    try:
+        return Tree(_Parser(text, inputs, max(k, 0)).parse())
     except RecursionError:
         # Only reachable when the caller is itself deep in the stack: the nesting bound
         # keeps the parser's own recursion small.
@@ -625,6 +646,16 @@ def _sympy_number(value: float, exact: bool) -> sympy.Expr:
     return sympy.Float(value)
 
 
+@contextlib.contextmanager
+def _sympy_depth(tree: Tree) -> Iterator[None]:
+    # Sympy builds, prints and simplifies by recursion, several frames per level: a tree
+    # well within MAX_DEPTH (log nested 100 deep) can exhaust Python's stack inside it.
+    try:
+        yield
+    except RecursionError:
+        raise RewardError(f"the tree is nested too deeply for sympy (height {tree.height})") from None
+
+
 def _sympy_leaf(tok: Token, inputs: InputSpace | None, exact: bool) -> sympy.Expr:
     import sympy
 
@@ -653,9 +684,12 @@ def to_sympy(tree: Tree, inputs: InputSpace | None = None, *, exact: bool = True
         for algebra; ``False``: as floats, for display.
     :return: the expression; sympy's automatic canonicalisation has been applied, so
         ``add(s0, s0)`` is already ``2*s0``.
+    :raises RewardError: if the tree is nested too deeply for sympy, or ``inputs`` is
+        neither an InputSpace nor None.
     """
     import sympy
 
+    _check_inputs(inputs)
     rules = _sympy_rules()
 
     def node(name: str, args: list[sympy.Expr]) -> sympy.Expr:
@@ -669,7 +703,8 @@ def to_sympy(tree: Tree, inputs: InputSpace | None = None, *, exact: bool = True
             with sympy.evaluate(False):
                 return rules[name](*args)
 
-    return _fold(tree, lambda tok: _sympy_leaf(tok, inputs, exact), node)
+    with _sympy_depth(tree):
+        return _fold(tree, lambda tok: _sympy_leaf(tok, inputs, exact), node)
 
 
 def _latex_name(name: str) -> str | None:
@@ -696,8 +731,10 @@ def to_latex(tree: Tree, inputs: InputSpace | None = None) -> str:
     :param tree: the tree.
     :param inputs: names for the inputs.
     :return: the LaTeX string (without surrounding ``$``).
+    :raises RewardError: if the tree is nested too deeply for sympy.
     """
-    return _latex(to_sympy(tree, inputs, exact=False))
+    with _sympy_depth(tree):
+        return _latex(to_sympy(tree, inputs, exact=False))
 
 
 def _to_piecewise(expr: sympy.Basic) -> sympy.Basic:
@@ -927,8 +964,10 @@ def simplified(tree: Tree, inputs: InputSpace | None = None, *, timeout: float =
     :param timeout: seconds allowed for ``sympy.simplify`` (the helper's start-up is not
         counted); ``0``: the cheap pipeline only.
     :return: the expression, logic shown as Iverson brackets where the result allows.
+    :raises RewardError: if the tree is nested too deeply for sympy.
     """
-    return _simplify(tree, inputs, timeout)
+    with _sympy_depth(tree):
+        return _simplify(tree, inputs, timeout)
 
 
 def simplified_infix(tree: Tree, inputs: InputSpace | None = None, *, timeout: float = SIMPLIFY_TIMEOUT_S) -> str:
@@ -942,8 +981,10 @@ def simplified_infix(tree: Tree, inputs: InputSpace | None = None, *, timeout: f
     :param inputs: names for the input symbols.
     :param timeout: seconds allowed for ``sympy.simplify``; ``0``: the cheap pipeline only.
     :return: the text.
+    :raises RewardError: if the tree is nested too deeply for sympy.
     """
-    return str(simplified(tree, inputs, timeout=timeout))
+    with _sympy_depth(tree):
+        return str(simplified(tree, inputs, timeout=timeout))
 
 
 def _sample_values(tree: Tree, columns: dict[Token, np.ndarray]) -> np.ndarray:
@@ -980,10 +1021,14 @@ def equivalent(a: Tree, b: Tree, *, timeout: float = SIMPLIFY_TIMEOUT_S) -> bool
     :param b: the other; inputs ``s_j`` and references ``x_k`` are compared by index.
     :param timeout: seconds allowed for ``sympy.simplify``; ``0``: the cheap pipeline only.
     :return: ``True`` (proven equal), ``False`` (shown different) or ``None`` (equal at
-        every sample, but no proof found in time).
+        every sample, but no proof found in time, or the trees too deep for sympy).
     """
     if a == b:
         return True
     if _differ_at_samples(a, b):
         return False
-    return True if _simplify(a, None, timeout, minus=b) == 0 else None
+    try:
+        difference = _simplify(a, None, timeout, minus=b)
+    except (RewardError, RecursionError):
+        return None  # too deep for sympy: no proof either way
+    return True if difference == 0 else None

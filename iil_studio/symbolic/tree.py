@@ -61,10 +61,14 @@ class Const:
     def __post_init__(self) -> None:
         if isinstance(self.value, bool) or not isinstance(self.value, (int, float, np.floating, np.integer)):
             raise RewardError(f"constant must be a number, got {self.value!r}")
-        if not math.isfinite(float(self.value)):
+        try:
+            value = float(self.value)
+        except OverflowError:  # an int beyond the float range; its repr may be refused too
+            raise RewardError("constant must be finite, got an integer too large for a float") from None
+        if not math.isfinite(value):
             raise RewardError(f"constant must be finite, got {self.value!r}")
         # -0.0 and 0.0 print alike; normalise so that equal text means equal trees.
-        object.__setattr__(self, "value", float(self.value) + 0.0)
+        object.__setattr__(self, "value", value + 0.0)
 
     arity = 0
 
@@ -86,6 +90,9 @@ Token = Union[Op, Var, Const, Ref]
 Path = tuple[int, ...]
 
 
+_INDEX_RE = re.compile(r"[0-9]+")
+
+
 def format_path(path: Path) -> str:
     """``()`` → ``"root"``, ``(1, 0)`` → ``"root.1.0"``."""
     return ".".join(["root", *map(str, path)])
@@ -94,7 +101,8 @@ def format_path(path: Path) -> str:
 def parse_path(text: str) -> Path:
     """Inverse of :func:`format_path`."""
     parts = text.strip().split(".")
-    if not parts or parts[0] != "root" or not all(p.isdigit() for p in parts[1:]):
+    # [0-9], not str.isdigit: that also accepts '²' and '①', which int() cannot read.
+    if not parts or parts[0] != "root" or not all(_INDEX_RE.fullmatch(p) for p in parts[1:]):
         raise RewardError(f"malformed node path {text!r}; expected 'root' or 'root.0.1'")
     return tuple(int(p) for p in parts[1:])
 
@@ -133,7 +141,8 @@ def token_from_text(text: str) -> Token:
 #: hierarchical reward a few hundred): far longer ones are damage or a runaway edit, and
 #: the printers and the editor's node table grow with the square of the length.
 MAX_TOKENS = 2000
-#: Deepest nesting (the root is level 0): recursion in the printers stays far from Python's limit.
+#: Deepest nesting (the root is level 0). The printers here do not recurse; sympy does, and
+#: its views (text.to_sympy, to_latex, simplified) refuse a tree too deep for it with a RewardError.
 MAX_DEPTH = 200
 
 
