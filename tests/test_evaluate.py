@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -211,6 +213,32 @@ def test_hierarchical_flattening_equals_joint_evaluation(X: np.ndarray) -> None:
     np.testing.assert_array_equal(evaluate_naive(h.hi, X, refs=lo_values), joint)
 
 
+def test_joint_evaluation_checks_unused_lo_trees() -> None:
+    # As documented: stricter than evaluate_naive of the flattened reward.
+    h = HierarchicalReward(Tree.from_prefix("add x1 s0"), (Tree.from_prefix("n2 s1"), Tree.from_prefix("sin s5")))
+    X = np.array([[1.0, 2.0], [3.0, 4.0]])
+    np.testing.assert_array_equal(evaluate_naive(h, X), [5.0, 19.0])
+    with pytest.raises(RewardError, match="reads input s5"):
+        evaluate_joint(h, X)
+
+
+def test_naive_refs_must_be_one_value_per_sample() -> None:
+    X = np.arange(6.0).reshape(3, 2)
+    hi = Tree.from_prefix("add x1 s0")
+    lo = np.array([10.0, 20.0, 30.0])
+    # Each of these once broadcast: wrong numbers, an (N, N) result or numpy's ValueError.
+    for bad, shape in ((lo[:1], (1,)), (lo[:, None], (3, 1)), (lo[:2], (2,)), (np.float64(1.0), ())):
+        problem = f"refs[0] (the values of x1) must have shape (3,), got {shape}"
+        with pytest.raises(RewardError, match=re.escape(problem)):
+            evaluate_naive(hi, X, refs=[bad])
+    with pytest.raises(RewardError, match=re.escape("refs[1] (the values of x2) must be numeric")):
+        evaluate_naive(Tree.from_prefix("x2"), X, refs=[lo, ["a", "b", "c"]])
+    # Sanitised like inputs, also where the root itself is the reference.
+    wild = np.array([np.nan, 1.0, np.inf])
+    np.testing.assert_array_equal(evaluate_naive(Tree.from_prefix("x1"), X, refs=[wild]), [0.0, 1.0, 0.0])
+    np.testing.assert_array_equal(evaluate_naive(hi, X, refs=[list(lo)]), [10.0, 22.0, 34.0])
+
+
 def test_non_finite_values_never_escape_and_are_counted() -> None:
     X = np.array([[1e30, 2.0], [np.nan, 1.0], [np.inf, -np.inf], [3.0, 4.0]])
     tree = Tree.from_prefix("add n2 n2 n2 n2 mult_by_10 s0 s1")
@@ -283,6 +311,19 @@ def test_step_accepts_float32_and_lists() -> None:
     assert step([1.0, 2.0]) == 21.0
     assert step(np.array([1.0, 2.0], dtype=np.float32)) == 21.0
     assert step(np.array([1.0, 2.0, 99.0])) == 21.0
+    assert step(np.array([[1.0, 2.0]])) == 21.0  # one row
+
+
+def test_step_refuses_a_batch() -> None:
+    # Flattened, a batch gave row 0's reward, or for X.T a mix of rows.
+    step = StepEvaluator(Tree.from_prefix("add s0 mul s1 2.0"))
+    X = np.array([[0.0, 1.0], [2.0, 3.0], [4.0, 5.0]])
+    for x in (X, X.T, [[0.0, 1.0], [2.0, 3.0]], X[None]):
+        problem = f"a sample is one row (q,) or (1, q) of inputs, got shape {np.shape(x)}"
+        with pytest.raises(RewardError, match=re.escape(problem)):
+            step(x)
+        with pytest.raises(RewardError, match="got shape"):
+            step.node_values(x)
 
 
 def test_errors_name_the_problem() -> None:
@@ -301,6 +342,16 @@ def test_errors_name_the_problem() -> None:
         StepEvaluator(Tree.from_prefix("s1"))(np.zeros(1))
     with pytest.raises(RewardError, match="dtype"):
         BatchEvaluator(X, np.float16)
+    # Refused when built: they once failed inside evaluate() with numpy's or dict's errors.
+    for kwargs, problem in (
+        ({"chunk": -16}, "chunk must be an integer >= 1, got -16"),
+        ({"chunk": 0}, "chunk must be an integer >= 1, got 0"),
+        ({"chunk": 2.5}, "chunk must be an integer >= 1, got 2.5"),
+        ({"cache_bytes": -1}, "cache_bytes must be an integer >= 0, got -1"),
+        ({"cache_bytes": None}, "cache_bytes must be an integer >= 0, got None"),
+    ):
+        with pytest.raises(RewardError, match=re.escape(problem)):
+            BatchEvaluator(X, **kwargs)
     with pytest.raises(RewardError, match="out of range"):
         BatchEvaluator(X).node_values(Tree.from_prefix("s0"), [1])
 

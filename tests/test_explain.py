@@ -74,6 +74,16 @@ def test_step_explanation_equals_batch() -> None:
         assert step.reward(x) == step(x)[0]
 
 
+def test_step_explanation_refuses_a_batch() -> None:
+    X = np.random.default_rng(1).standard_normal((20, 3))
+    step = StepExplainer(TREE)
+    np.testing.assert_array_equal(step(X[:1]), step(X[0]))
+    with pytest.raises(RewardError, match=r"got shape \(20, 3\)"):
+        step(X)  # once the vector of the first 3 numbers, row 0's
+    with pytest.raises(RewardError, match=r"got shape \(3, 20\)"):
+        step.reward(X.T)
+
+
 def test_hierarchical_rewards_are_explained_on_the_flattened_tree() -> None:
     lo = (Tree.from_prefix("mul s0 s1"), Tree.from_prefix("sin s2"))
     h = HierarchicalReward(Tree.from_prefix("greater_than x1 x2"), lo)

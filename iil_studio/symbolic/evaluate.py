@@ -667,6 +667,21 @@ def _check_inputs(tree: Tree, n_inputs: int) -> None:
         raise RewardError(f"the tree reads input s{max(used)} but the samples have {n_inputs} input(s)")
 
 
+def _sanitised_refs(refs: Sequence[np.ndarray], n: int) -> list[np.ndarray]:
+    # A ref of the wrong shape would broadcast against the (N,) node values: silently wrong
+    # numbers for length 1, an (N, N) result for a column.
+    out = []
+    for k, ref in enumerate(refs, start=1):
+        try:
+            v = np.asarray(ref, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise RewardError(f"refs[{k - 1}] (the values of x{k}) must be numeric") from None
+        if v.shape != (n,):
+            raise RewardError(f"refs[{k - 1}] (the values of x{k}) must have shape ({n},), got {v.shape}")
+        out.append(np.where(np.isfinite(v), v, SANITISE_VALUE))
+    return out
+
+
 def _naive_sweep(tree: Tree, X: np.ndarray, refs: Sequence[np.ndarray] | None, keep: bool) -> list[np.ndarray]:
     # Post-order evaluation by a reverse pre-order sweep: the recursive definition with
     # the recursion unrolled, so a long tree cannot hit Python's recursion limit.
@@ -700,12 +715,17 @@ def evaluate_naive(tree: Reward, X: np.ndarray, refs: Sequence[np.ndarray] | Non
 
     :param tree: the tree; a :class:`HierarchicalReward` is flattened.
     :param X: samples (N, q).
-    :param refs: values (N,) of the LO trees ``x1 …`` when ``tree`` is a HI tree on its own.
+    :param refs: values (N,) of the LO trees ``x1 …`` when ``tree`` is a HI tree on its own;
+        sanitised like the inputs.
     :return: the reward of every sample, float64 (N,).
+    :raises RewardError: for malformed samples or refs, or a tree reading an input beyond
+        ``X``'s columns.
     """
     t = as_tree(tree)
     Xs = sanitise_inputs(X)
     _check_inputs(t, Xs.shape[1])
+    if refs is not None:
+        refs = _sanitised_refs(refs, Xs.shape[0])
     return _naive_sweep(t, Xs, refs, keep=False)[0]
 
 
@@ -726,11 +746,14 @@ def evaluate_joint(reward: HierarchicalReward, X: np.ndarray) -> np.ndarray:
     """Evaluate a hierarchical reward the way the paper writes it: each LO tree once, then
     the HI tree with the LO values in place of ``x_k`` (reference semantics, float64).
 
-    Equal to :func:`evaluate_naive` of ``reward.flatten()``: both sanitise the same values.
+    Equal to :func:`evaluate_naive` of ``reward.flatten()`` (both sanitise the same values),
+    except that every LO tree is checked against ``X``, also one the HI tree never refers
+    to: an unused LO tree that reads an input beyond ``X``'s columns raises here.
 
     :param reward: the hierarchical reward.
     :param X: samples (N, q).
     :return: float64 (N,).
+    :raises RewardError: if any tree reads an input beyond ``X``'s columns.
     """
     Xs = sanitise_inputs(X)
     for t in (reward.hi, *reward.lo):
@@ -980,6 +1003,11 @@ class BatchResult:
     total_seconds: float
 
 
+def _check_count(name: str, value: object, least: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < least:
+        raise RewardError(f"{name} must be an integer >= {least}, got {value!r}")
+
+
 class BatchEvaluator:
     """Evaluates many trees on one fixed data set.
 
@@ -995,7 +1023,9 @@ class BatchEvaluator:
         tolerance) or ``np.float64`` (agrees with :func:`evaluate_naive` to about 1e-12).
     :param cache_bytes: memory the whole-tree cache may hold (0 disables it).
     :param threads: threads for the kernel (default: the CPUs this process may use).
-    :param chunk: samples per chunk (default: chosen so the scratch fits in L2).
+    :param chunk: samples per chunk, at least 1 (default: chosen so the scratch fits in L2).
+    :raises RewardError: for a bad dtype, ``cache_bytes`` or ``chunk``, or samples that are
+        not a numeric 2-D array.
     """
 
     def __init__(
@@ -1010,6 +1040,10 @@ class BatchEvaluator:
         self.dtype = np.dtype(dtype)
         if self.dtype not in (np.dtype(np.float32), np.dtype(np.float64)):
             raise RewardError(f"dtype must be float32 or float64, got {self.dtype}")
+        # Checked here: a negative value would only fail later, deep in the kernel or the cache.
+        _check_count("cache_bytes", cache_bytes, 0)
+        if chunk is not None:
+            _check_count("chunk", chunk, 1)
         X = _as_samples(X)
         with np.errstate(all="ignore"):
             xs = np.ascontiguousarray(X.T, dtype=np.float64).astype(self.dtype)
@@ -1298,7 +1332,11 @@ class StepEvaluator:
 
     def _x(self, x: np.ndarray) -> np.ndarray:
         if type(x) is not np.ndarray or x.dtype != np.float64 or x.ndim != 1:
-            x = np.ascontiguousarray(x, dtype=np.float64).reshape(-1)
+            x = np.ascontiguousarray(x, dtype=np.float64)
+            # Flattening a batch would evaluate its first q numbers as one sample.
+            if x.ndim > 2 or x.ndim == 2 and x.shape[0] != 1:
+                raise RewardError(f"a sample is one row (q,) or (1, q) of inputs, got shape {x.shape}")
+            x = x.reshape(-1)
         if x.shape[0] < self.n_inputs:
             raise RewardError(f"the tree reads input s{self.n_inputs - 1} but the sample has {x.shape[0]} input(s)")
         # NaN and ±inf inputs go through the kernel's sanitiser at the leaf.
@@ -1307,8 +1345,10 @@ class StepEvaluator:
     def __call__(self, x: np.ndarray) -> float:
         """The reward of one sample.
 
-        :param x: the inputs (q,) of one sample (obs then act).
+        :param x: the inputs (q,) of one sample (obs then act); a single row (1, q) is
+            accepted too.
         :return: the reward (finite).
+        :raises RewardError: if ``x`` has another shape, or too few inputs for the tree.
         """
         return step_kernel(self._prog, self._cv, self._x(x), self._vals, self._params)
 
