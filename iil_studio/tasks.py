@@ -28,7 +28,11 @@ Gymnasium when this module is imported:
 
 ``gym.make(id, k=40)`` or ``gym.make(id, spacing=2.0)`` overrides the defaults; any other
 keyword goes to the base environment. ``info["task_reward_dense"]`` always holds the dense
-reward of the step.
+reward of the step. An id's time limit is its base environment's, and ``gym.make`` applies the
+sparse wrapper (the spec's ``additional_wrappers``) outside its ``TimeLimit``, so the wrapper
+sees every episode end, also under ``gym.make(id, max_episode_steps=N)``: the delayed
+variants pay the remainder on the last step of any episode. (A ``TimeLimit`` put around the
+wrapper by hand stays unseen by it; put it below, as :func:`sparse_env` does.)
 
 Ant-v5 keeps Gymnasium's default observation (``include_cfrc_ext_in_observation=True``,
 105 entries) so that ``gym.make("Ant-v5")``, a teacher and its demonstrations agree. The 78
@@ -48,6 +52,7 @@ from dataclasses import dataclass
 from typing import Any, Literal, SupportsFloat
 
 import gymnasium as gym
+from gymnasium.envs.registration import WrapperSpec
 
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.tree import InputSpace
@@ -193,7 +198,7 @@ def make_env(task_id: str, **kwargs: Any) -> gym.Env:
     return gym.make(task_id, **kwargs)
 
 
-class DelayedReward(gym.Wrapper):
+class DelayedReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Pays the dense reward late: the sum of the last ``k`` rewards on every ``k``-th step of
     an episode, and whatever is still owed on the step that ends it (terminated or
     truncated), so the episode return is unchanged. The dense reward of each step is kept
@@ -204,6 +209,7 @@ class DelayedReward(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, k: int = DEFAULT_DELAY) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, k=k)  # so that env.spec can remake the stack
         super().__init__(env)
         if isinstance(k, bool) or not isinstance(k, int) or k < 1:
             raise ValueError(f"the delay k must be a positive whole number of steps, got {k!r}")
@@ -230,7 +236,7 @@ class DelayedReward(gym.Wrapper):
         return obs, paid, terminated, truncated, info
 
 
-class MilestoneReward(gym.Wrapper):
+class MilestoneReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """Reward 1 each time the forward progress ``x − x_reset`` first crosses the next
     multiple of ``spacing`` (several on one step pay several); going back pays nothing and
     costs nothing. ``x`` is ``info["x_position"]``, which the v5 locomotion envs report on
@@ -242,6 +248,7 @@ class MilestoneReward(gym.Wrapper):
     """
 
     def __init__(self, env: gym.Env, spacing: float = 1.0) -> None:
+        gym.utils.RecordConstructorArgs.__init__(self, spacing=spacing)
         super().__init__(env)
         try:
             metres = float(spacing)
@@ -280,16 +287,19 @@ class MilestoneReward(gym.Wrapper):
 
 def sparse_env(base_env: str, kind: SparseKind, k: int = DEFAULT_DELAY, spacing: float | None = None,
                **kwargs: Any) -> gym.Env:
-    """The sparse variant ``kind`` of ``base_env``: Gymnasium's entry point of the
-    ``iil_studio/*`` ids.
+    """The sparse variant ``kind`` of ``base_env``, wrapped around ``gymnasium.make(base_env, ...)``
+    (``gym.make`` of an ``iil_studio/*`` id builds the same stack, see the module docstring).
 
     :param base_env: the dense Gymnasium id, e.g. ``"Hopper-v5"``.
     :param kind: ``"delayed"`` (:class:`DelayedReward`) or ``"milestone"`` (:class:`MilestoneReward`).
     :param k: the delay, for ``"delayed"``.
     :param spacing: metres per milestone, for ``"milestone"``; default :data:`MILESTONE_SPACING`.
-    :param kwargs: passed to ``gymnasium.make(base_env, ...)`` (e.g. ``render_mode``).
+    :param kwargs: passed to ``gymnasium.make(base_env, ...)`` (e.g. ``render_mode``, ``max_episode_steps``).
     """
-    env = gym.make(base_env, **kwargs)
+    return _wrap(gym.make(base_env, **kwargs), base_env, kind, k, spacing)
+
+
+def _wrap(env: gym.Env, base_env: str, kind: SparseKind, k: int, spacing: float | None) -> gym.Env:
     if kind == "delayed":
         return DelayedReward(env, k)
     if kind == "milestone":
@@ -297,13 +307,29 @@ def sparse_env(base_env: str, kind: SparseKind, k: int = DEFAULT_DELAY, spacing:
     raise ValueError(f"unknown sparse kind {kind!r}; use 'delayed' or 'milestone'")
 
 
+def _dense_env(base_env: str, kind: SparseKind, k: int = DEFAULT_DELAY, spacing: float | None = None,
+               **kwargs: Any) -> gym.Env:
+    """Entry point of the ``iil_studio/*`` ids: the bare dense environment. ``kind``, ``k`` and
+    ``spacing`` are read back from the spec by :func:`_sparse_wrapper`."""
+    return gym.make(base_env, max_episode_steps=-1, disable_env_checker=True, **kwargs).unwrapped
+
+
+def _sparse_wrapper(env: gym.Env) -> gym.Env:
+    """Additional wrapper of the ``iil_studio/*`` ids, which ``gym.make`` applies outside its
+    ``TimeLimit``; the settings are the ``gym.make`` keywords, kept in the spec's ``kwargs``."""
+    kw = env.unwrapped.spec.kwargs
+    return _wrap(env, kw["base_env"], kw["kind"], kw.get("k", DEFAULT_DELAY), kw.get("spacing"))
+
+
 def _register() -> None:
     for spec in TASKS.values():
         if spec.sparse is not None and spec.env_id not in gym.registry:
             gym.register(
                 spec.env_id,
-                entry_point=f"{__name__}:sparse_env",
+                entry_point=f"{__name__}:_dense_env",
                 kwargs={"base_env": spec.base_env, "kind": spec.sparse},
+                max_episode_steps=gym.spec(spec.base_env).max_episode_steps,
+                additional_wrappers=(WrapperSpec(spec.sparse, f"{__name__}:_sparse_wrapper", {}),),
             )
 
 

@@ -121,6 +121,30 @@ def test_delayed_episode_returns_equal_dense_returns():
     assert sum(r != 0.0 for r in delayed) == math.ceil(len(delayed) / 20)
 
 
+@pytest.mark.parametrize("env_id", ["iil_studio/HalfCheetahDelayed-v0", "iil_studio/HalfCheetahSparse-v0"])
+def test_delayed_pays_the_remainder_under_a_shorter_time_limit(env_id):
+    env = gym.make(env_id, max_episode_steps=30)  # k = 20: steps 21-30 are owed at the end
+    try:
+        paid, infos = _random_episode(env, 0)
+        assert len(paid) == 30 and env.spec.max_episode_steps == 30
+        assert sum(paid) == pytest.approx(sum(i["task_reward_dense"] for i in infos))
+        assert paid[-1] == pytest.approx(sum(i["task_reward_dense"] for i in infos[20:]))
+    finally:
+        env.close()
+    assert gym.spec(env_id).max_episode_steps == gym.spec("HalfCheetah-v5").max_episode_steps == 1000
+
+
+def test_a_sparse_env_remade_from_its_spec_keeps_its_settings():
+    env = make_env("iil_studio/HopperMilestone-v0", spacing=0.5, max_episode_steps=40)
+    again = gym.make(env.spec)
+    try:
+        assert again.get_wrapper_attr("spacing") == 0.5 and again.spec.max_episode_steps == 40
+        assert isinstance(again, MilestoneReward) and _find(again.env, MilestoneReward) is None
+    finally:
+        env.close()
+        again.close()
+
+
 class _Track(gym.Env):
     """A body that moves along x by scripted amounts, reporting x_position as MuJoCo envs do."""
 
