@@ -40,6 +40,15 @@ MAX_COUNT = 10**12
 
 def positive_int(text: str) -> int:
     """argparse type: a whole number from 1 to :data:`MAX_COUNT`, also written as ``1e6``."""
+    return _count(text, 1)
+
+
+def count_int(text: str) -> int:
+    """argparse type: a whole number from 0 to :data:`MAX_COUNT`, also written as ``1e6``."""
+    return _count(text, 0)
+
+
+def _count(text: str, least: int) -> int:
     try:
         # Decimal reads ``1e6`` exactly (a float would round ``1e99`` and overflow on ``1e400``).
         number = Decimal(text.strip())
@@ -47,8 +56,8 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
     if not number.is_finite() or number != number.to_integral_value():
         raise argparse.ArgumentTypeError(f"{text!r} is not a whole number")
-    if number < 1 or number > MAX_COUNT:
-        raise argparse.ArgumentTypeError(f"must be from 1 to {MAX_COUNT:.0e}, got {text}")
+    if number < least or number > MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be from {least} to {MAX_COUNT:.0e}, got {text}")
     return int(number)
 
 

@@ -70,10 +70,14 @@ def _rows(name: str, arr: object, dim: int) -> np.ndarray:
         raise ExpertCostError(f"{name} must hold real numbers, got dtype {a.dtype}")
     if a.ndim != 2 or a.shape[1] != dim:
         raise ExpertCostError(f"{name} must be a 2-D array (N, {dim}), got shape {a.shape}")
+    # Checked after the cast: a float64 beyond float32's range would be stored as inf.
+    with np.errstate(over="ignore"):
+        a = np.ascontiguousarray(a, dtype=np.float32)
     bad = ~np.isfinite(a)
     if bad.any():
-        raise ExpertCostError(f"{name} holds {int(bad.sum())} NaN or inf value(s) (first in row {int(np.argwhere(bad)[0][0])})")
-    return np.ascontiguousarray(a, dtype=np.float32)
+        raise ExpertCostError(f"{name} holds {int(bad.sum())} NaN, inf or beyond-float32 value(s) "
+                              f"(first in row {int(np.argwhere(bad)[0][0])})")
+    return a
 
 
 def _pair(obs: object, act: object, obs_dim: int, act_dim: int) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, SupportsFloat
@@ -67,6 +68,10 @@ class Rollout:
     metadata: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
+        for name in _ARRAYS:
+            arr = getattr(self, name)
+            if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+                raise RolloutError(f"rollout {name} must hold real numbers, got dtype {arr.dtype}")
         t = self.X.shape[0] if self.X.ndim == 2 else -1
         if t < 1:
             raise RolloutError(f"a rollout needs (T, q) inputs with T >= 1, got shape {self.X.shape}")
@@ -120,12 +125,16 @@ def load_rollout(path: str | Path) -> Rollout:
     """
     path = Path(path)
     where = f"rollout file {path}"
+    if not path.is_file():
+        raise RolloutError(f"{where}: {'is a folder' if path.is_dir() else 'no such file'}")
+    if not zipfile.is_zipfile(path):
+        # np.load would try the file as a pickle or a .npy and say so, which misleads.
+        raise RolloutError(f"{where}: not a readable .npz (not a zip archive)")
+    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except FileNotFoundError:
-        raise RolloutError(f"{where}: no such file") from None
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, RuntimeError) as exc:
         raise RolloutError(f"{where}: not a readable .npz ({exc})") from None
     try:
         meta = json.loads(arrays.pop("meta").tobytes().decode())
@@ -135,6 +144,11 @@ def load_rollout(path: str | Path) -> Rollout:
         raise RolloutError(f"{where}: not an iIL Studio rollout")
     if not isinstance(meta.get("format_version"), int) or meta["format_version"] > _FORMAT_VERSION:
         raise RolloutError(f"{where}: format version {meta.get('format_version')!r} is newer than this iIL Studio reads")
+    for key, kind in (("env_id", str), ("step", int), ("episode", int), ("terminated", bool)):
+        if not isinstance(meta.get(key), kind):
+            raise RolloutError(f"{where}: metadata {key!r} is {'missing' if key not in meta else f'not a {kind.__name__}'}")
+    if not isinstance(meta.get("metadata", {}), dict):
+        raise RolloutError(f"{where}: metadata 'metadata' is not a JSON object")
     missing = [k for k in _ARRAYS if k not in arrays]
     if missing:
         raise RolloutError(f"{where}: missing array(s) {', '.join(missing)}")

@@ -92,6 +92,7 @@ def test_score_expression(data_csv):
         (["discover", "DATA", "--out", "DATA", "--json", "DATA/x/m.json", "--quiet"], "--json"),
         (["expert", "--env", "InvertedPendulum-v5", "--teacher", "bundled", "--out", "DATA/x"], "is a file, not a"),
         (["expert", "--env", "InvertedPendulum-v5", "--teacher", "bundled", "--out", "DATA"], "is a file, expected"),
+        (["expert", "--env", "InvertedPendulum-v5", "--eval-every", "-1", "--out", "DATA/x"], "must be from 0 to"),
     ],
 )
 def test_user_errors_are_one_line_and_exit_2(args, message, data_csv):
@@ -130,3 +131,27 @@ def test_checkpoint_resume_and_warm_start(tmp_path, data_csv):
     other.write_text("\n".join([lines[0], *lines[1:][::-1][:500]]) + "\n")
     res = cli("discover", str(other), "--iterations", "1", "--resume", str(state), *common)
     assert res.returncode == 2 and "saved on other data" in res.stderr, res.stderr
+
+
+def test_score_reads_the_columns_by_the_reward_files_input_names(tmp_path, capsys):
+    from iil_studio.symbolic.files import save_reward
+    from iil_studio.symbolic.text import parse
+    from iil_studio.symbolic.tree import InputSpace
+
+    rng = np.random.default_rng(0)
+    h, s = rng.random(300), rng.random(300)
+    (tmp_path / "d.csv").write_text("height,speed,cost\n" + "".join(f"{a},{b},{b}\n" for a, b in zip(h, s)))
+    np.savez(tmp_path / "unnamed.npz", X=np.stack([h, s], axis=1), y=s)
+    saved = InputSpace(("speed", "height"))
+    save_reward(tmp_path / "speed.json", parse("speed", saved), saved)
+    assert main(["score", str(tmp_path / "speed.json"), str(tmp_path / "d.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "tree: speed" in out and "R 1.000000" in out
+    other = InputSpace(("speed", "angle"))
+    save_reward(tmp_path / "angle.json", parse("angle * speed", other), other)
+    assert main(["score", str(tmp_path / "angle.json"), str(tmp_path / "d.csv")]) == 2
+    assert f"reads inputs (speed, angle); {tmp_path / 'd.csv'} has (height, speed), without angle" in capsys.readouterr().err
+    # Data without names: nothing to match, the columns are read by position.
+    assert main(["score", str(tmp_path / "speed.json"), str(tmp_path / "unnamed.npz")]) == 0
+    captured = capsys.readouterr()
+    assert "has no input names; the tree reads the columns by position" in captured.err and "tree: s0" in captured.out

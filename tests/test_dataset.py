@@ -52,6 +52,22 @@ def test_bad_csv(tmp_path, content, match):
         load_dataset(tmp_path / "d.csv")
 
 
+def test_csv_with_a_byte_order_mark_loads_like_without(tmp_path):
+    (tmp_path / "excel.csv").write_bytes(b"\xef\xbb\xbfheight,speed,cost\n1,2,3\n")
+    ds = load_dataset(tmp_path / "excel.csv")
+    assert ds.inputs.names == ("height", "speed") and ds.X.tolist() == [[1.0, 2.0]]
+
+
+@pytest.mark.parametrize("content", [
+    'height,speed,cost\n"1,2,3\n' + "1,2,3\n" * 30_000,  # a stray quote runs to the end of the file
+    "a,b,cost\n1,1," + "9" * 200_000 + "\n",
+])
+def test_csv_the_csv_module_cannot_read_is_refused(tmp_path, content):
+    (tmp_path / "d.csv").write_text(content)
+    with pytest.raises(DatasetError, match=f"{tmp_path / 'd.csv'}: not a readable CSV .*field limit.*stopped at line"):
+        load_dataset(tmp_path / "d.csv")
+
+
 def test_bad_npz_and_paths(tmp_path):
     with pytest.raises(DatasetError, match="no such file"):
         load_dataset(tmp_path / "missing.npz")

@@ -106,6 +106,72 @@ def test_expert_user_errors_exit_2(tmp_path, capsys):
     assert "not a Stable-Baselines3" in capsys.readouterr().err
 
 
+def _teacher_copy(folder, stats=None):
+    """The shipped Hopper teacher's zip in ``folder``, with ``stats`` (bytes) as its statistics file."""
+    from iil_studio.demonstrations import bundled_teacher
+
+    zip_path, pkl_path = folder / "Hopper-v5-teacher.zip", folder / "Hopper-v5-teacher-vecnormalize.pkl"
+    zip_path.write_bytes(bundled_teacher("Hopper-v5").read_bytes())
+    if stats is not None:
+        pkl_path.write_bytes(stats)
+    return zip_path, pkl_path
+
+
+def test_a_teacher_without_its_statistics_is_refused(tmp_path, capsys):
+    zip_path, pkl_path = _teacher_copy(tmp_path)
+    assert main(["expert", "--env", "Hopper-v5", "--teacher", str(zip_path), "--transitions", "10",
+                 "--eval-episodes", "1", "--out", str(tmp_path / "out"), "--quiet"]) == 2
+    assert f"observation statistics {pkl_path} are missing" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_foreign_or_damaged_teacher_files_are_refused(tmp_path):
+    from iil_studio.demonstrations import bundled_teacher
+    from iil_studio.demonstrations.teacher import load_teacher
+
+    with pytest.raises(DemonstrationError, match="not a Stable-Baselines3 PPO file .No data found"):
+        load_teacher(bundled_demonstrations("Hopper-v5"), "Hopper-v5")
+    good = bundled_teacher("Hopper-v5").with_name("Hopper-v5-teacher-vecnormalize.pkl").read_bytes()
+    zip_path, pkl_path = _teacher_copy(tmp_path, good[: len(good) // 2])
+    with pytest.raises(DemonstrationError, match=f"{pkl_path}: not a readable VecNormalize.*truncated"):
+        load_teacher(zip_path, "Hopper-v5")
+    walker = bundled_teacher("Walker2d-v5").with_name("Walker2d-v5-teacher-vecnormalize.pkl")
+    pkl_path.write_bytes(walker.read_bytes())
+    with pytest.raises(DemonstrationError, match=r"not observation statistics for Hopper-v5 .*\(17,\) != \(11,\)"):
+        load_teacher(zip_path, "Hopper-v5")
+
+
+def test_expert_refuses_a_negative_evaluation_interval(tmp_path, capsys):
+    from iil_studio.demonstrations.teacher import train_teacher
+
+    with pytest.raises(SystemExit) as stop:  # argparse's own exit
+        main(["expert", "--env", "InvertedPendulum-v5", "--eval-every", "-1", "--out", str(tmp_path)])
+    assert stop.value.code == 2
+    assert "argument --eval-every: must be from 0 to" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="eval_every must be 0 or more"):
+        train_teacher("InvertedPendulum-v5", 64, eval_every=-1, progress_bar=False)
+
+
+def test_expert_checks_its_output_files_before_training(tmp_path, capsys):
+    (tmp_path / "InvertedPendulum-v5-teacher.zip").mkdir()
+    assert main(["expert", "--env", "InvertedPendulum-v5", "--steps", "512", "--out", str(tmp_path), "--quiet"]) == 2
+    assert f"--out {tmp_path / 'InvertedPendulum-v5-teacher.zip'} is a folder, expected a file" in capsys.readouterr().err
+    assert not (tmp_path / "InvertedPendulum-v5.npz").exists()
+
+
+def test_expert_keeps_the_trained_teacher_when_recording_fails(tmp_path, monkeypatch, capsys):
+    import iil_studio.demonstrations.teacher as teacher_module
+
+    def fail(*args, **kwargs):
+        raise OSError("recording failed")
+
+    monkeypatch.setattr(teacher_module, "record_demonstrations", fail)
+    assert main(["expert", "--env", "InvertedPendulum-v5", "--steps", "512", "--eval-every", "0", "--out", str(tmp_path),
+                 "--quiet"]) == 2
+    assert "recording failed" in capsys.readouterr().err
+    assert teacher_module.load_teacher(tmp_path / "InvertedPendulum-v5-teacher.zip", "InvertedPendulum-v5").steps_trained >= 512
+
+
 def _demos(n=20, **over):
     rng = np.random.default_rng(0)
     arrays = {"obs": rng.normal(size=(n, 4)), "act": rng.normal(size=(n, 1)), "next_obs": rng.normal(size=(n, 4)),
@@ -169,6 +235,9 @@ def test_missing_array_is_named(tmp_path):
     ({"obs": np.zeros(20)}, "must be 2-D"),
     ({"rewards": np.ones((20, 2))}, "rewards has shape"),
     ({"obs": np.full((20, 4), np.nan)}, "obs holds 80 NaN"),
+    # finite in float64, inf once stored as float32
+    ({"obs": np.where(np.arange(80).reshape(20, 4) == 29, 1e39, 0.0)}, "obs holds 1 NaN, inf or beyond-float32.*row 7"),
+    ({"rewards": np.full(20, -5e38)}, "rewards holds 20 NaN, inf or beyond-float32"),
     ({"done": np.full(20, 2)}, "only 0/1"),
     ({"terminated": np.ones(20, bool)}, "terminated but not done"),
     ({"metadata": {}}, "env_id"),

@@ -177,3 +177,14 @@ def test_training_is_reproducible_and_leaves_the_global_rng_alone():
         runs.append(cost.logits(*_clouds(20, 9)))
     np.testing.assert_array_equal(runs[0], runs[1])
     assert torch.rand(1) == before
+
+
+def test_values_beyond_float32_are_refused_not_stored_as_inf():
+    buffer = PolicyBuffer(4, 1)
+    obs = np.zeros((10, 4))
+    obs[3, 0] = 1e39  # finite in float64
+    with pytest.raises(ExpertCostError, match="obs holds 1 NaN, inf or beyond-float32 value.*row 3"):
+        buffer.add(obs, np.zeros((10, 1)))
+    with pytest.raises(ExpertCostError, match="act holds"):
+        ExpertCost(np.zeros((10, 4)), np.full((10, 1), -4e38))
+    assert len(buffer) == 0

@@ -24,8 +24,10 @@ and Stable-Baselines3); this module only reads, checks and writes files.
 
 from __future__ import annotations
 
+import io
 import json
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -34,6 +36,7 @@ from typing import Any
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.files import atomic_write
 from iil_studio.symbolic.tree import InputSpace
 from iil_studio.tasks import TASKS, get_task
 
@@ -98,10 +101,14 @@ class Demonstrations:
                 want = f"({m}, n_act)" if name == "act" else f"({m},)"
                 raise DemonstrationError(f"{where}: {name} has shape {arrays[name].shape}, expected {want}")
         for name in _FLOAT_ARRAYS:
+            # Checked after the cast: a float64 beyond float32's range would be stored as inf.
+            with np.errstate(over="ignore"):
+                arrays[name] = np.ascontiguousarray(arrays[name], dtype=np.float32)
             bad = ~np.isfinite(arrays[name])
             if bad.any():
                 row = int(np.argwhere(bad)[0][0])
-                raise DemonstrationError(f"{where}: {name} holds {int(bad.sum())} NaN or inf value(s) (first in row {row})")
+                raise DemonstrationError(f"{where}: {name} holds {int(bad.sum())} NaN, inf or beyond-float32 value(s) "
+                                         f"(first in row {row})")
         for name in _BOOL_ARRAYS:
             if not np.isin(arrays[name], (0, 1)).all():
                 raise DemonstrationError(f"{where}: {name} must hold only 0/1 or booleans")
@@ -112,7 +119,7 @@ class Demonstrations:
             raise DemonstrationError(f"{where}: metadata must be a dict naming the environment in 'env_id'")
         self._check_names(obs.shape[1], act.shape[1])
         for name in _FLOAT_ARRAYS:
-            object.__setattr__(self, name, np.ascontiguousarray(arrays[name], dtype=np.float32))
+            object.__setattr__(self, name, arrays[name])
         for name in _BOOL_ARRAYS:
             object.__setattr__(self, name, arrays[name].astype(bool))
 
@@ -154,7 +161,11 @@ class Demonstrations:
 
 
 def save_demonstrations(demos: Demonstrations, path: str | Path) -> Path:
-    """Write ``demos`` as a compressed ``.npz`` (the format of this module) and return the path."""
+    """Write ``demos`` as a compressed ``.npz`` (the format of this module) and return the path.
+
+    The file is replaced atomically: a failed write (a full disk, Ctrl-C) raises
+    :class:`DemonstrationError` and leaves an existing file at ``path`` as it was.
+    """
     path = Path(path)
     meta = {"format": FORMAT, "format_version": FORMAT_VERSION, **demos.metadata}
     try:
@@ -162,9 +173,20 @@ def save_demonstrations(demos: Demonstrations, path: str | Path) -> Path:
     except (TypeError, ValueError) as exc:
         raise DemonstrationError(f"metadata is not JSON-serialisable: {exc}") from None
     arrays = {name: getattr(demos, name) for name in _FLOAT_ARRAYS + _BOOL_ARRAYS}
-    with path.open("wb") as f:
-        np.savez_compressed(f, metadata=np.array(text), **arrays)
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, metadata=np.array(text), **arrays)
+    write_file(path, buffer.getvalue())
     return path
+
+
+def write_file(path: Path, data: bytes) -> None:
+    """Replace ``path`` by ``data`` atomically (:func:`~iil_studio.symbolic.files.atomic_write`);
+    :class:`DemonstrationError` names the file when that fails, leaving an existing one unchanged."""
+    try:
+        atomic_write(path, data)
+    except OSError as exc:
+        raise DemonstrationError(f"{path}: cannot be written ({exc.strerror or exc}); "
+                                 "an existing file there is unchanged") from exc
 
 
 def load_demonstrations(path: str | Path) -> Demonstrations:
@@ -178,10 +200,11 @@ def load_demonstrations(path: str | Path) -> Demonstrations:
     if not zipfile.is_zipfile(p):
         # np.load would try the file as a pickle and say so, which misleads.
         raise DemonstrationError(f"{where}: not a readable .npz file (not a zip archive)")
+    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
     try:
         with np.load(p, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError, KeyError) as exc:
+    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, RuntimeError) as exc:
         raise DemonstrationError(f"{where}: not a readable .npz file ({exc})") from None
     meta_arr = arrays.pop("metadata", None)
     if meta_arr is None or meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:
@@ -244,4 +267,5 @@ __all__ = [
     "bundled_teacher",
     "load_demonstrations",
     "save_demonstrations",
+    "write_file",
 ]

@@ -3,8 +3,10 @@
 Writes ``DIR/<env>.npz`` (the demonstrations, see :mod:`iil_studio.demonstrations`),
 ``DIR/<env>-teacher.zip`` (the SB3 model) and ``DIR/<env>-teacher-vecnormalize.pkl`` (its
 observation statistics), where ``<env>`` is the task's dense base environment, and prints
-the metadata. ``--teacher ZIP`` records from a saved teacher instead of training one, e.g.
-to record more transitions for the paper's amount-of-data study (section 4.4.5).
+the metadata. Every output path is checked before training starts, and the teacher is saved
+as soon as it is trained, so a failure later does not cost the training. ``--teacher ZIP``
+records from a saved teacher instead of training one, e.g. to record more transitions for
+the paper's amount-of-data study (section 4.4.5).
 
 Shipped demonstrations (``iil_studio/data/demonstrations/<env>.npz``, found by
 :func:`iil_studio.demonstrations.bundled_demonstrations`) are made by recording into a
@@ -19,7 +21,7 @@ import argparse
 import json
 from pathlib import Path
 
-from iil_studio.cli import UserError, check_output, positive_int, seed_int
+from iil_studio.cli import UserError, check_output, count_int, positive_int, seed_int
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -32,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("demonstrations"), metavar="DIR", help="output folder (default ./demonstrations)")
     p.add_argument("--eval-episodes", type=positive_int, default=10, metavar="E",
                    help="episodes of the teacher's return evaluation (default 10)")
-    p.add_argument("--eval-every", type=int, default=50_000, metavar="N",
+    p.add_argument("--eval-every", type=count_int, default=50_000, metavar="N",
                    help="evaluate the teacher every N training steps and keep the best policy (default 50000; 0: keep the last)")
     p.add_argument("--teacher", type=Path, default=None, metavar="ZIP",
                    help="record from this saved teacher .zip instead of training ('bundled': the one that ships for ENV)")
@@ -46,14 +48,20 @@ def run(args: argparse.Namespace) -> int:
     import torch
 
     from iil_studio.demonstrations import save_demonstrations
-    from iil_studio.demonstrations.teacher import load_teacher, record_demonstrations, train_teacher
+    from iil_studio.demonstrations.teacher import load_teacher, record_demonstrations, teacher_files, train_teacher
     from iil_studio.tasks import get_task
 
     spec = get_task(args.env)
     if args.teacher is not None and args.steps is not None:
         raise UserError("--steps trains a new teacher; leave it out with --teacher")
-    check_output(args.out, "--out", folder=True)  # before training and recording, not after
+    demos_path = args.out / f"{spec.base_env}.npz"
+    outputs = [demos_path, *(teacher_files(args.out, spec.base_env) if args.teacher is None else ())]
+    # Before training and recording, not after: an unwritable output would lose them.
+    check_output(args.out, "--out", folder=True)
+    for path in outputs:
+        check_output(path, "--out")
     torch.set_num_threads(args.threads)
+    written: list[Path] = []
     if args.teacher is not None:
         if str(args.teacher) == "bundled":
             from iil_studio.demonstrations import bundled_teacher
@@ -64,12 +72,12 @@ def run(args: argparse.Namespace) -> int:
         log = None if args.quiet else (lambda line: print(line, flush=True))
         teacher = train_teacher(spec.env_id, args.steps, seed=args.seed, progress_bar=not args.quiet,
                                 eval_every=args.eval_every or None, log=log)
+        args.out.mkdir(parents=True, exist_ok=True)
+        written += teacher.save(args.out)  # the costly part, kept even if recording fails
     demos = record_demonstrations(teacher, args.transitions, seed=args.seed, eval_episodes=args.eval_episodes,
                                   task=spec.env_id)
     args.out.mkdir(parents=True, exist_ok=True)
-    written = [save_demonstrations(demos, args.out / f"{spec.base_env}.npz")]
-    if args.teacher is None:
-        written += teacher.save(args.out)
+    written.append(save_demonstrations(demos, demos_path))
     print(json.dumps(demos.metadata, indent=2))
     for path in written:
         print(f"wrote {path}")

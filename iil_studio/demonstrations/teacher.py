@@ -20,8 +20,11 @@ observations: the teacher normalises its own input with the statistics it was tr
 
 from __future__ import annotations
 
+import io
 import json
+import pickle
 import zipfile
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import closing
 from dataclasses import asdict, dataclass
@@ -35,7 +38,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from iil_studio import __version__
-from iil_studio.demonstrations import DemonstrationError, Demonstrations
+from iil_studio.demonstrations import DemonstrationError, Demonstrations, write_file
 from iil_studio.tasks import get_task
 
 if TYPE_CHECKING:
@@ -155,15 +158,24 @@ class Teacher:
         return np.asarray(action, dtype=np.float32)
 
     def save(self, folder: str | Path) -> list[Path]:
-        """Write ``<env>-teacher.zip`` (SB3) and, if it normalises, ``<env>-teacher-vecnormalize.pkl``."""
-        folder = Path(folder)
-        zip_path = folder / f"{self.env_id}-teacher.zip"
-        self.model.save(zip_path)
-        written = [zip_path]
+        """Write ``<env>-teacher.zip`` (SB3) and, if it normalises, ``<env>-teacher-vecnormalize.pkl``
+        (:func:`teacher_files`), each replaced atomically; returns the paths written."""
+        zip_path, pkl_path = teacher_files(folder, self.env_id)
+        model = io.BytesIO()
+        self.model.save(model)
+        contents = {zip_path: model.getvalue()}
         if self.normalizer is not None:
-            written.append(_normalizer_path(zip_path))
-            self.normalizer.save(written[-1])
-        return written
+            # The bytes VecNormalize.save writes, which opens the file in place instead.
+            contents[pkl_path] = pickle.dumps(self.normalizer)
+        for path, data in contents.items():
+            write_file(path, data)
+        return list(contents)
+
+
+def teacher_files(folder: str | Path, env_id: str) -> tuple[Path, Path]:
+    """The model ``.zip`` and observation statistics ``.pkl`` that :meth:`Teacher.save` writes in ``folder``."""
+    zip_path = Path(folder) / f"{env_id}-teacher.zip"
+    return zip_path, _normalizer_path(zip_path)
 
 
 def _normalizer_path(zip_path: Path) -> Path:
@@ -182,7 +194,7 @@ def train_teacher(env_id: str, steps: int | None = None, seed: int = 0, config: 
     :param progress_bar: show SB3's progress bar.
     :param eval_every: every this many steps (and at the end), evaluate the deterministic
         policy over ``eval_episodes`` episodes and return the best one seen rather than the
-        last (``None``: the last).
+        last (``None`` or 0: the last; negative raises ``ValueError``).
     :param eval_episodes: episodes per evaluation.
     :param log: receives one line per evaluation.
     """
@@ -194,6 +206,8 @@ def train_teacher(env_id: str, steps: int | None = None, seed: int = 0, config: 
     steps = spec.teacher_steps if steps is None else steps
     if steps < 1:
         raise ValueError(f"steps must be positive, got {steps}")
+    if eval_every is not None and eval_every < 0:
+        raise ValueError(f"eval_every must be 0 or more steps, got {eval_every}")
     config = config or TEACHER_CONFIGS[spec.base_env]
     venv = make_vec_env(spec.base_env, n_envs=1, seed=seed)
     normalizer = VecNormalize(venv, gamma=config.gamma) if config.normalize else None
@@ -267,11 +281,16 @@ class _KeepBest(BaseCallback):
 
 
 def load_teacher(path: str | Path, env_id: str) -> Teacher:
-    """Load a teacher written by :meth:`Teacher.save` (its ``-vecnormalize.pkl`` is read when
-    present beside the zip). SB3 files hold pickled objects: load only teachers you trust.
+    """Load a teacher written by :meth:`Teacher.save`, with the observation statistics in the
+    ``-vecnormalize.pkl`` beside the zip. The statistics are required: every teacher this
+    tool trains normalises its input (:attr:`TeacherConfig.normalize`), and the zip does not
+    say whether it does, so a policy without them would silently act on unscaled observations.
+    SB3 files hold pickled objects: load only teachers you trust.
 
     :param path: the ``.zip`` of the PPO model.
     :param env_id: the task it acts in; its spaces must match the model's.
+    :raises DemonstrationError: naming the file, for a missing, foreign or damaged model or
+        statistics file, or one made for other spaces.
     """
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
@@ -280,9 +299,9 @@ def load_teacher(path: str | Path, env_id: str) -> Teacher:
     base = get_task(env_id).base_env
     if not path.is_file():
         raise DemonstrationError(f"{path}: {'is a folder, not a teacher file' if path.is_dir() else 'no such teacher file'}")
-    try:
+    try:  # SB3 asserts that the zip holds its "data" member
         model = PPO.load(path, device="cpu")
-    except (zipfile.BadZipFile, KeyError, ValueError, RuntimeError, EOFError, OSError) as exc:
+    except (zipfile.BadZipFile, zlib.error, KeyError, ValueError, RuntimeError, EOFError, OSError, AssertionError) as exc:
         raise DemonstrationError(f"{path}: not a Stable-Baselines3 PPO file ({exc})") from None
     env = gym.make(base)
     try:
@@ -293,11 +312,22 @@ def load_teacher(path: str | Path, env_id: str) -> Teacher:
                                          f"{base}'s has {mine.shape}")
     finally:
         env.close()
-    normalizer = None
-    if _normalizer_path(path).is_file():
-        normalizer = VecNormalize.load(str(_normalizer_path(path)), DummyVecEnv([lambda: gym.make(base)]))
-        normalizer.training = False
-        normalizer.norm_reward = False
+    stats = _normalizer_path(path)
+    if not stats.is_file():
+        raise DemonstrationError(f"{path}: its observation statistics {stats} are missing; the teacher normalises "
+                                 "its input with them (keep the .pkl that was saved beside the .zip)")
+    venv = DummyVecEnv([lambda: gym.make(base)])
+    try:
+        normalizer = VecNormalize.load(str(stats), venv)
+    except AssertionError as exc:  # SB3 asserts that the spaces agree
+        venv.close()
+        raise DemonstrationError(f"{stats}: not observation statistics for {base} ({exc})") from None
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, KeyError, TypeError,
+            ValueError, OSError) as exc:
+        venv.close()
+        raise DemonstrationError(f"{stats}: not a readable VecNormalize statistics file ({exc})") from None
+    normalizer.training = False
+    normalizer.norm_reward = False
     return Teacher(model, base, normalizer)
 
 

@@ -9,13 +9,16 @@ columns of (obs, act) in order; their names come from the file (``input_names`` 
 from __future__ import annotations
 
 import csv
+import io
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.files import atomic_write
 from iil_studio.symbolic.tree import InputSpace
 
 
@@ -93,8 +96,14 @@ class CostDataset:
         return self.subset(perm[k:]), self.subset(perm[:k])
 
     def save_npz(self, path: str | Path) -> None:
-        """Write as ``.npz`` with ``X``, ``y`` and ``input_names``."""
-        np.savez_compressed(path, X=self.X, y=self.cost, input_names=np.array(self.inputs.names))
+        """Write to ``path`` as ``.npz`` with ``X``, ``y`` and ``input_names``, replacing an
+        existing file atomically (a failed write raises :class:`DatasetError` and leaves it as it was)."""
+        buffer = io.BytesIO()
+        np.savez_compressed(buffer, X=self.X, y=self.cost, input_names=np.array(self.inputs.names))
+        try:
+            atomic_write(path, buffer.getvalue())
+        except OSError as exc:
+            raise DatasetError(f"{path}: cannot be written ({exc.strerror or exc})") from exc
 
 
 def _names_or_default(names: object, q: int, where: str) -> InputSpace:
@@ -111,10 +120,11 @@ def _load_npz(path: Path) -> CostDataset:
     if path.is_file() and not zipfile.is_zipfile(path):
         # np.load would try the file as a pickle and say so, which misleads.
         raise DatasetError(f"{where}: not a readable .npz file (not a zip archive)")
+    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
     try:
         with np.load(path, allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, OSError, ValueError, EOFError) as exc:
+    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, RuntimeError) as exc:
         raise DatasetError(f"{where}: not a readable .npz file ({exc})") from None
     if "X" in arrays and "y" in arrays:
         X, c = arrays["X"], arrays["y"]
@@ -136,10 +146,15 @@ def _load_npz(path: Path) -> CostDataset:
 def _load_csv(path: Path) -> CostDataset:
     where = str(path)
     try:
-        with path.open(newline="", encoding="utf-8") as f:
-            rows = list(csv.reader(f))
+        # utf-8-sig drops the byte-order mark that spreadsheets write at the start of a "CSV UTF-8" export.
+        with path.open(newline="", encoding="utf-8-sig") as f:
+            reader = csv.reader(f)
+            rows = list(reader)
     except UnicodeDecodeError:
         raise DatasetError(f"{where}: not a UTF-8 text file") from None
+    except csv.Error as exc:
+        # e.g. a stray quote, which makes the rest of the file one field longer than csv's limit
+        raise DatasetError(f"{where}: not a readable CSV ({exc}; stopped at line {reader.line_num})") from None
     rows = [r for r in rows if r]
     if not rows:
         raise DatasetError(f"{where}: the file is empty")
