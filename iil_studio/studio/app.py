@@ -172,7 +172,7 @@ class Studio:
         if paths:
             try:
                 self._show_rollout(load_rollout(paths[-1]))
-            except RewardError:
+            except (RewardError, OSError):  # an unreadable last snapshot: the next one replaces it
                 pass
         self._refresh_all()
         self._running = True
@@ -381,7 +381,7 @@ class Studio:
                 return
             try:
                 rollout = load_rollout(paths[-1])
-            except RewardError as exc:
+            except (RewardError, OSError) as exc:
                 self._alert(str(exc))
                 return
             self._show_rollout(rollout, chosen=True)
