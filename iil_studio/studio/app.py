@@ -163,8 +163,8 @@ class Studio:
         self._running = False
 
         self.server = viser.ViserServer(host=host, port=port, label="iIL Studio", verbose=False)
-        self.server.gui.configure_theme(control_layout="fixed", control_width="large", show_share_button=False,
-                                        brand_color=(33, 102, 172))
+        self.server.gui.configure_theme(control_width="large", show_share_button=False, brand_color=(33, 102, 172))
+        self.server.gui.main_panel.dock_right()  # what control_layout="fixed" did before viser deprecated it
         self._build_gui()
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
