@@ -1057,6 +1057,24 @@ def test_mean_curve_averages_seeds_over_their_common_epochs():
     assert "| s0 5.0 @ never |" in _table({"E": summary})
 
 
+def test_mean_curve_matches_seeds_by_step():
+    from iil_studio.training.bench import final_return, mean_curve, summarise
+
+    def run(method, seed, points):
+        # An epoch in which no episode ended logs no task return (None here).
+        rows = [{"step": s, **({} if v is None else {"task_return": v})} for s, v in points]
+        return {"env": "E", "method": method, "seed": seed, "metrics": rows, "seconds": 1.0,
+                "final_return": final_return(rows), "disagreement": None}
+
+    a = run("iil-r", 0, [(1000, 1.0), (2000, 2.0), (3000, 3.0), (4000, 4.0), (5000, 5.0)])
+    b = run("iil-r", 1, [(1000, 1.0), (2000, None), (3000, 3.0), (4000, 4.0), (5000, 5.0)])
+    assert [(r["step"], r["task_return"]) for r in mean_curve([a, b])] == [
+        (1000.0, 1.0), (2000.0, 2.0), (3000.0, 3.0), (4000.0, 4.0), (5000.0, 5.0)]
+    ppo = run("ppo", 0, [(1000 * i, 3.5) for i in range(1, 6)])
+    # The seed mean 1 … 5 first averages 3.5 or more over 3 epochs at step 5000 (mean 4).
+    assert summarise([ppo, a, b])["E"]["iil-r"]["mean_curve_steps_to_ppo_final"] == 5000
+
+
 def test_bench_gives_no_ratio_when_ppo_never_improved():
     from iil_studio.training.bench import _table, summarise
 

@@ -69,7 +69,9 @@ CHECKPOINT_EVERY = 50
 
 def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = REACH_WINDOW) -> float:
     """The first step at which the task return, averaged over ``window`` epochs, reaches
-    ``target`` (``nan`` if it never does)."""
+    ``target`` (``nan`` if it never does). The epochs are those that logged a return: an
+    epoch in which no episode ended has none, and the average runs over the ``window``
+    latest that did."""
     s, v = _curve(rows)
     if v.size == 0 or not math.isfinite(target):
         return math.nan
@@ -80,14 +82,22 @@ def steps_to_reach(rows: list[dict[str, Any]], target: float, window: int = REAC
 
 
 def mean_curve(runs: list[dict[str, Any]]) -> list[dict[str, float]]:
-    """The seed-mean learning curve of ``runs`` (one task and method) over the epochs all
-    of them have, as metric rows."""
+    """The seed-mean learning curve of ``runs`` (one task and method), as metric rows: at each
+    step any run logged a return, up to the last step every run reached, the mean over the
+    runs that logged one there. Runs are matched by step, not by position: an epoch in which
+    no episode ended logs no return, and pairing by position would shift that run's later
+    epochs one back against the others."""
     curves = [_curve(r["metrics"]) for r in runs]
-    n = min((v.size for _, v in curves), default=0)
-    if n == 0:
+    if not curves or any(v.size == 0 for _, v in curves):
         return []
-    mean = np.mean([v[:n] for _, v in curves], axis=0)
-    return [{"step": float(a), "task_return": float(b)} for a, b in zip(curves[0][0][:n], mean)]
+    last = min(s[-1] for s, _ in curves)
+    steps = np.unique(np.concatenate([s[s <= last] for s, _ in curves]))
+    table = np.full((len(curves), steps.size), np.nan)
+    for row, (s, v) in zip(table, curves):
+        keep = s <= last
+        row[np.searchsorted(steps, s[keep])] = v[keep]
+    mean = np.nanmean(table, axis=0)  # every step comes from some run, so no column is all NaN
+    return [{"step": float(a), "task_return": float(b)} for a, b in zip(steps, mean)]
 
 
 #: The summary key of a PPO taken from an earlier grid (``--ppo-reference``).
