@@ -104,3 +104,30 @@ def test_teacher_batch_rejects_foreign_tokens():
     bank = GeneratorBank(lib, 1)
     with pytest.raises(RewardError, match="not in this generator's library"):
         bank.teacher_batch([[Tree((Op("sin"), Ref(1)))]])
+
+
+def test_risk_seeking_elite_holds_distinct_trees_only():
+    lib = TokenLibrary.build(2, ("add", "mul"), (1.0,), 0, 8, 1)
+    bank = GeneratorBank(lib, 2)
+    pg = PolicyGradient(bank, "risk_seeking", epsilon=0.05)
+    # Generator 0 collapsed: tree A (R 0.9) 59 times and tree B (R 0.1) once, two distinct
+    # trees where keep = ceil(0.05 * 60) = 3. Generator 1's 60 trees are all distinct.
+    r = np.array([[0.9] * 59 + [0.1], [i / 60 for i in range(60)]])
+    first = np.zeros((2, 60), dtype=bool)
+    first[0, [0, 59]] = True
+    first[1] = True
+    rows, base = pg.select(r, first)
+    assert rows.tolist() == [[0, 59, -1], [59, 58, 57]]
+    assert base.tolist() == [0.1, 57 / 60]  # the best tree A gets +0.8, not 0
+    batch = bank.sample(60, np.random.default_rng(0))
+    replay = bank.teacher_batch([[Tree.from_prefix("s0")], [Tree.from_prefix("s1")]])
+    # The update trains on the two elites (5 trees) and the replay, the padding left out.
+    logp, entropy = bank.log_prob(batch.select(np.where(rows >= 0, rows, 0)))
+    replay_logp, replay_entropy = bank.log_prob(replay)
+    adv = np.take_along_axis(r, np.where(rows >= 0, rows, 0), axis=1) - base[:, None]
+    real = torch.from_numpy(rows >= 0)
+    total = (torch.from_numpy(adv.astype(np.float32)) * logp)[real].sum() + (torch.tensor([[0.4], [-0.45]]) * replay_logp).sum()
+    expected = -total / 7 - 3e-4 * torch.cat([entropy[real], replay_entropy.reshape(-1)]).mean()
+    stats = pg.step(batch, r, first, replay, np.array([[0.5], [0.5]]))
+    assert stats.baseline == [0.1, 57 / 60]
+    assert stats.loss == pytest.approx(float(expected.detach()), rel=1e-5)

@@ -66,7 +66,9 @@ class PolicyGradient:
         """Rows to train on, (K, n), and their baseline (K,).
 
         ``first`` (K, B) marks the first occurrence of each distinct tree; the risk-seeking
-        elite is drawn from distinct trees so that one repeated tree cannot fill it.
+        elite is drawn from distinct trees so that one repeated tree cannot fill it. A
+        generator whose batch holds fewer distinct trees than ⌈εB⌉ keeps them all, with
+        R_ε the lowest R among them; its row is padded with -1 up to the longest elite.
         """
         K, B = rewards.shape
         if self.rule == "reinforce":
@@ -77,9 +79,14 @@ class PolicyGradient:
             self.baseline = self.baseline_decay * self.baseline + (1 - self.baseline_decay) * means
             return np.tile(np.arange(B), (K, 1)), base
         keep = max(1, math.ceil(self.epsilon * B))
-        ranked = np.where(first, rewards, -np.inf) if first is not None else rewards
-        order = np.argsort(-ranked, axis=1, kind="stable")[:, :keep]
-        quantile = np.take_along_axis(rewards, order[:, -1:], axis=1)[:, 0]
+        distinct = np.ones_like(rewards, dtype=bool) if first is None else np.asarray(first, dtype=bool)
+        sizes = np.minimum(keep, distinct.sum(axis=1))
+        if not sizes.all():
+            raise ValueError("first marks no tree of some generator's batch; each batch has a first tree")
+        # Distinct trees before repeats, then best first; stable, so ties keep batch order.
+        order = np.lexsort((-rewards, ~distinct), axis=1)[:, : sizes.max()]
+        quantile = rewards[np.arange(K), order[np.arange(K), sizes - 1]]
+        order[np.arange(order.shape[1])[None, :] >= sizes[:, None]] = -1
         return order, quantile
 
     def step(
@@ -97,18 +104,21 @@ class PolicyGradient:
         priority-queue training), so a good tree found once keeps pulling the generator.
         """
         rows, base = self.select(rewards, first)
-        parts = [(batch.select(rows), np.take_along_axis(rewards, rows, axis=1))]
+        real = rows >= 0
+        rows = np.where(real, rows, 0)
+        parts = [(batch.select(rows), np.take_along_axis(rewards, rows, axis=1), real)]
         if replay is not None and replay_rewards is not None:
-            parts.append((replay, replay_rewards))
+            parts.append((replay, replay_rewards, np.ones(replay_rewards.shape, dtype=bool)))
         total = torch.zeros(())
         count = 0
         entropies = []
-        for sub, r in parts:
-            adv = torch.from_numpy((r - base[:, None]).astype(np.float32))
+        for sub, r, mask in parts:
+            # Padding rows stand in for trees a short elite lacks: no push, no count, no entropy.
+            adv = torch.from_numpy(np.where(mask, r - base[:, None], 0.0).astype(np.float32))
             logp, entropy = self.bank.log_prob(sub)
             total = total + (adv * logp).sum()
-            count += adv.numel()
-            entropies.append(entropy.reshape(-1))
+            count += int(mask.sum())
+            entropies.append(entropy[torch.from_numpy(mask)])
         entropy = torch.cat(entropies)
         loss = -total / count - self.entropy_weight * entropy.mean()
         self.optimizer.zero_grad(set_to_none=True)
