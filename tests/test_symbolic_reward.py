@@ -286,6 +286,36 @@ def test_steps_per_second_measures_a_wrapped_env():
     assert rate > 100
 
 
+def test_malformed_settings_are_refused_by_name():
+    nan, inf = float("nan"), float("inf")
+    for kwargs, message in (
+        (dict(beta=nan), "beta must be finite, got nan"),
+        (dict(beta=inf), "beta must be finite, got inf"),
+        (dict(clip=-1.0), "clip must be positive, got -1.0"),
+        (dict(clip=0.0), "clip must be positive, got 0.0"),
+        (dict(clip=nan), "clip must be positive, got nan"),
+        (dict(value_bound=-1.0), "value_bound must be positive, got -1.0"),
+        (dict(value_bound=inf), "value_bound must be finite, got inf"),
+        (dict(gamma=nan), r"gamma must lie in \[0, 1\], got nan"),
+        (dict(window=2.5, explanations=True), "window is a number of explanations, an integer; got 2.5"),
+        (dict(window=0), "at least one explanation, got 0"),
+    ):
+        with pytest.raises(RewardError, match=message):
+            _wrapped("cart_position", **kwargs)
+    env = _wrapped("cart_position", clip=None, window=np.int64(2))
+    assert env.clip == inf
+    # The settable properties check what they are given, and keep the old value on a refusal.
+    for name, value, message in (("beta", nan, "beta must be finite"), ("clip", -1.0, "clip must be positive"),
+                                 ("value_bound", 0.0, "value_bound must be positive"),
+                                 ("gamma", 1.5, r"gamma must lie in \[0, 1\]")):
+        before = getattr(env, name)
+        with pytest.raises(RewardError, match=message):
+            setattr(env, name, value)
+        assert getattr(env, name) == before
+    env.beta, env.clip, env.value_bound, env.gamma = 0.5, inf, 10.0, 0.9
+    assert (env.beta, env.clip, env.value_bound, env.gamma) == (0.5, inf, 10.0, 0.9)
+
+
 def test_action_or_observation_of_the_wrong_size_is_refused():
     env = SymbolicRewardWrapper(_BrokenEnv(), parse("s0 + s2"), explanations=True)
     env.reset(seed=0)

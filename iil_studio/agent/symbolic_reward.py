@@ -78,7 +78,7 @@ from __future__ import annotations
 import math
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, SupportsFloat
 
@@ -180,11 +180,37 @@ def _array(dtype: np.dtype, layout: str = "C") -> types.Array:
     return types.Array(from_dtype(np.dtype(dtype)), 1, layout)
 
 
-class _Setting:
-    """A wrapper setting kept in the state block, where the compiled step reads it."""
+def _finite(name: str, value: float) -> None:
+    if not math.isfinite(value):
+        raise RewardError(f"{name} must be finite, got {value}")
 
-    def __init__(self, slot: int, kind: type) -> None:
-        self.slot, self.kind = slot, kind
+
+def _unit(name: str, value: float) -> None:
+    if not 0.0 <= value <= 1.0:
+        raise RewardError(f"{name} must lie in [0, 1], got {value}")
+
+
+def _positive(name: str, value: float) -> None:
+    # A bound c <= 0 makes min(max(x, -c), c) the constant -c, whatever the tree says.
+    if not value > 0.0:
+        raise RewardError(f"{name} must be positive, got {value}")
+
+
+def _positive_finite(name: str, value: float) -> None:
+    _positive(name, value)
+    _finite(name, value)
+
+
+class _Setting:
+    """A wrapper setting kept in the state block, where the compiled step reads it;
+    ``check(name, value)`` raises a :class:`RewardError` for a value it refuses."""
+
+    def __init__(self, slot: int, kind: type, check: Callable[[str, float], None] | None = None) -> None:
+        self.slot, self.kind, self.check = slot, kind, check
+        self.name = ""
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
 
     def __get__(self, obj: SymbolicRewardWrapper | None, owner: type) -> Any:
         if obj is None:
@@ -192,7 +218,14 @@ class _Setting:
         return self.kind(obj._f[obj._s0 + self.slot])
 
     def __set__(self, obj: SymbolicRewardWrapper, value: Any) -> None:
-        obj._f[obj._s0 + self.slot] = float(value)
+        obj._f[obj._s0 + self.slot] = self.validate(value)
+
+    def validate(self, value: Any) -> float:
+        """``value`` as stored, once ``check`` accepts it."""
+        value = float(value)
+        if self.check is not None:
+            self.check(self.name, value)
+        return value
 
 
 class SymbolicRewardWrapper(gym.Wrapper):
@@ -212,23 +245,23 @@ class SymbolicRewardWrapper(gym.Wrapper):
     :param gamma: discount of the running return that ``sigma`` is estimated from; use the
         agent's.
     :param clip: bound of the normalised bonus ``b / sigma`` (``VecNormalize``'s
-        ``clip_reward``); ``None`` for no clip.
-    :param value_bound: bound of the raw bonus and of explanation values.
+        ``clip_reward``), positive; ``None`` for no clip.
+    :param value_bound: bound of the raw bonus and of explanation values, positive and finite.
     :param version: version number of ``reward``.
     """
 
     #: Weight of the bonus.
-    beta = _Setting(_BETA, float)
+    beta = _Setting(_BETA, float, _finite)
     #: Include the task reward.
     use_task_reward = _Setting(_TASK, bool)
     #: Divide the bonus by the running standard deviation of its returns.
     normalize = _Setting(_NORMALIZE, bool)
     #: Discount of the running return of the bonus.
-    gamma = _Setting(_GAMMA, float)
+    gamma = _Setting(_GAMMA, float, _unit)
     #: Bound of the normalised bonus (``inf`` for none).
-    clip = _Setting(_CLIP, float)
+    clip = _Setting(_CLIP, float, _positive)
     #: Bound of the raw bonus and of explanation values.
-    value_bound = _Setting(_BOUND, float)
+    value_bound = _Setting(_BOUND, float, _positive_finite)
     #: Update the normalising statistics (``VecNormalize.training``); switch off to
     #: evaluate a trained agent with frozen statistics.
     training = _Setting(_TRAINING, bool)
@@ -252,10 +285,15 @@ class SymbolicRewardWrapper(gym.Wrapper):
         super().__init__(env)
         obs_space = _flat_box(env.observation_space, "observation")
         act_space = _flat_box(env.action_space, "action")
+        if isinstance(window, bool) or not isinstance(window, int | np.integer):
+            raise RewardError(f"the explanation window is a number of explanations, an integer; got {window!r}")
         if window < 1:
             raise RewardError(f"the explanation window must hold at least one explanation, got {window}")
-        if not 0.0 <= gamma <= 1.0:
-            raise RewardError(f"gamma must lie in [0, 1], got {gamma}")
+        # Checked before anything is built; the properties check later assignments.
+        cls = type(self)
+        for name, value in (("beta", beta), ("gamma", gamma), ("clip", math.inf if clip is None else clip),
+                            ("value_bound", value_bound)):
+            getattr(cls, name).validate(value)
         self.explanations = bool(explanations)
         #: Steps whose final reward was non-finite and replaced by 0.
         self.guarded_rewards = 0
