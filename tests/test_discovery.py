@@ -7,7 +7,10 @@ import pytest
 import torch
 
 from iil_studio.discovery import CostDataset, DiscoveryConfig, discover
+from iil_studio.discovery.estimator import SymbolicRewardRegressor
+from iil_studio.discovery.hall_of_fame import HallOfFame
 from iil_studio.discovery.search import Discovery, DiscoveryError, decompose
+from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.evaluate import evaluate_naive
 from iil_studio.symbolic.text import parse
 from iil_studio.symbolic.tree import HierarchicalReward, InputSpace, Tree, as_tree
@@ -96,6 +99,36 @@ def test_bad_state_file(tmp_path):
         Discovery.load_state(tmp_path / "bad.pt", ds)
 
 
+def test_resume_a_warm_start_with_more_lo_trees_than_n_lo(tmp_path):
+    ds = planted("speed * height + angle", n=500)
+    cfg = small("hierarchical", n_lo=2, operators=("add", "mul", "sub"), warm_start_steps=5, neighbourhood=0,
+                mutations=0, max_samples=500)
+    warm = HierarchicalReward(Tree.from_prefix("add x1 add x2 x3"), (
+        Tree.from_prefix("mul s0 s1"), Tree.from_prefix("add s2 s2"), Tree.from_prefix("sub s0 s1")))
+    search = Discovery(ds, cfg, warm_start=warm)
+    search.run(max_iterations=1)
+    assert search.lo.bank.k == 3
+    search.save_state(tmp_path / "s.pt")
+    resumed = Discovery.load_state(tmp_path / "s.pt", ds, same_data=True)
+    assert resumed.lo.bank.k == 3 and resumed.best_r == search.best_r
+    assert all(torch.equal(a, b) for a, b in zip(search.lo.bank.state_dict().values(),
+                                                  resumed.lo.bank.state_dict().values()))
+    assert resumed.run(max_iterations=1) == "iterations"
+    # A state written before the count was saved still loads.
+    state = torch.load(tmp_path / "s.pt", weights_only=True)
+    del state["levels"]["lo"]["generators"]
+    torch.save(state, tmp_path / "old.pt")
+    assert Discovery.load_state(tmp_path / "old.pt", ds).lo.bank.k == 3
+    state["levels"]["lo"]["generators"] = 2
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(DiscoveryError, match="records 2 generators but holds the replay memory of 3"):
+        Discovery.load_state(tmp_path / "bad.pt", ds)
+    state["levels"]["lo"]["memory"] = state["levels"]["lo"]["memory"][:2]
+    torch.save(state, tmp_path / "bad.pt")
+    with pytest.raises(DiscoveryError, match="saved generator weights do not fit 2 generators"):
+        Discovery.load_state(tmp_path / "bad.pt", ds)
+
+
 def test_warm_start_from_a_persons_tree():
     ds = planted("if_then_else(speed, 0.5, greater_than(height, 1.0))")
     person = parse("if_then_else(speed, 0.5, greater_than(height, 1.2))", ds.inputs)
@@ -147,6 +180,18 @@ def test_bad_config():
         DiscoveryConfig(n_inputs=0)
     with pytest.raises(DiscoveryError, match="n_inputs is 9, but the data has 4 inputs"):
         Discovery(planted("speed"), small("flat", n_inputs=9))
+    for name, value in (("temperature", 0.0), ("temperature", -1.0), ("temperature", float("inf")),
+                        ("tanh_constant", float("nan")), ("tanh_constant", 0.0)):
+        with pytest.raises(DiscoveryError, match=f"{name} must be positive and finite, got {value}"):
+            DiscoveryConfig(**{name: value})
+    for value in (0.0, -1.0, 7.0, float("nan")):
+        with pytest.raises(DiscoveryError, match=rf"epsilon \(the risk-seeking quantile\) must lie in \(0, 1\], got {value}"):
+            DiscoveryConfig(epsilon=value)
+    assert DiscoveryConfig(epsilon=1.0).epsilon == 1.0
+    with pytest.raises(DiscoveryError, match="hall_of_fame_size must be at least 1, got 0"):
+        DiscoveryConfig(hall_of_fame_size=0)
+    with pytest.raises(ValueError, match="at least one reward, got size 0"):
+        HallOfFame(0)
 
 
 def test_constant_refinement_fits_a_smooth_constant():
@@ -158,3 +203,10 @@ def test_constant_refinement_fits_a_smooth_constant():
     assert constants_of(fitted) == pytest.approx([0.7], abs=1e-6)
     h = decompose(parse("speed * 0.5 + n2(height * 0.5)", ds.inputs), 2, 15)
     assert constants_of(h).size == 2 and isinstance(refine(h, ds.X[:500], ds.cost[:500]), HierarchicalReward)
+
+
+def test_an_unfitted_regressor_says_so():
+    model = SymbolicRewardRegressor(mode="flat")
+    for use in (lambda: model.predict(np.zeros((3, 2))), lambda: model.reward_, model.latex):
+        with pytest.raises(RewardError, match=r"not fitted yet; call fit\(X, y\) first"):
+            use()

@@ -63,10 +63,11 @@ class SymbolicRewardRegressor:
         """The best tree's value on each row of ``X``."""
         from iil_studio.symbolic.evaluate import evaluate
 
+        reward = self.reward_  # refuses an unfitted model before its inputs are read
         X = np.asarray(X, dtype=np.float64)
         if X.ndim != 2 or X.shape[1] != self.inputs_.size:
             raise RewardError(f"X must have shape (N, {self.inputs_.size}), got {X.shape}")
-        return evaluate(as_tree(self.reward_), X)
+        return evaluate(as_tree(reward), X)
 
     def sympy(self):
         """The best tree as a sympy expression."""

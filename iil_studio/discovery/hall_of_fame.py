@@ -38,6 +38,8 @@ class HallOfFame:
     """
 
     def __init__(self, size: int = 20) -> None:
+        if size < 1:
+            raise ValueError(f"a hall of fame keeps at least one reward, got size {size}")
         self.size = size
         self._heap: list[Entry] = []  # min-heap: the worst kept entry is first
         self._keys: set[str] = set()

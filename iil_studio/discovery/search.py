@@ -13,6 +13,7 @@ as defaults), then :class:`Discovery` (one iteration = sample, evaluate, update)
 from __future__ import annotations
 
 import hashlib
+import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field, fields
@@ -78,19 +79,19 @@ class DiscoveryConfig:
     :param batch_size: trees per generator per iteration m (256).
     :param hidden: LSTM hidden units (64).
     :param lr: Adam learning rate (1e-3).
-    :param tanh_constant: logit squash (2.5).
-    :param temperature: logit temperature (5.0).
+    :param tanh_constant: logit squash (2.5; positive).
+    :param temperature: logit temperature (5.0; positive).
     :param entropy_weight: entropy bonus (3e-4).
     :param update_rule: ``"risk_seeking"`` (default, chosen by measurement; see ``docs/measurements.md``)
         or ``"reinforce"`` (the paper's moving-average baseline).
-    :param epsilon: risk-seeking quantile.
+    :param epsilon: risk-seeking quantile, in (0, 1].
     :param baseline_decay: REINFORCE baseline decay.
     :param budget_seconds: wall-clock budget.
     :param max_iterations: iteration budget (``None``: only the time budget).
     :param seed: seeds data subsampling, sampling and weight initialisation.
     :param max_samples: the search evaluates trees on at most this many samples.
     :param holdout: share of the data held out to report generalisation (0: none).
-    :param hall_of_fame_size: distinct best rewards kept.
+    :param hall_of_fame_size: distinct best rewards kept (at least 1).
     :param stop_r: stop once the best training signal reaches this.
     :param fit_constants: refine the float constants of the final best trees with scipy
         (off by default; see :mod:`iil_studio.discovery.constants`).
@@ -157,9 +158,17 @@ class DiscoveryConfig:
             raise DiscoveryError("the operator library is empty")
         if self.mode == "hierarchical" and not any(not OPERATORS[o].is_logic for o in self.operators):
             raise DiscoveryError("hierarchical search needs at least one arithmetic operator for the LO trees")
-        for name in ("max_length", "lo_max_length", "n_lo", "batch_size", "hidden", "max_samples"):
+        for name in ("max_length", "lo_max_length", "n_lo", "batch_size", "hidden", "max_samples",
+                     "hall_of_fame_size"):
             if getattr(self, name) < 1:
                 raise DiscoveryError(f"{name} must be at least 1, got {getattr(self, name)}")
+        for name in ("temperature", "tanh_constant"):
+            # 0 or NaN turns every logit into NaN: the generators would emit one tree forever.
+            value = getattr(self, name)
+            if not (value > 0 and math.isfinite(value)):
+                raise DiscoveryError(f"{name} must be positive and finite, got {value}")
+        if not 0 < self.epsilon <= 1:
+            raise DiscoveryError(f"epsilon (the risk-seeking quantile) must lie in (0, 1], got {self.epsilon}")
         if self.neighbourhood < 0:
             raise DiscoveryError(f"neighbourhood must be 0 (off) or positive, got {self.neighbourhood}")
         if not 0 <= self.enumerate_length <= 4:
@@ -728,6 +737,8 @@ class Discovery:
                 name: {
                     "tokens": [token_text(t) for t in lvl.lib.tokens],
                     "max_length": lvl.lib.max_length,
+                    # A warm start may give more LO generators than n_lo.
+                    "generators": lvl.bank.k,
                     "bank": lvl.bank.state_dict(),
                     "pg": lvl.pg.state_dict(),
                     "memory": [[(key, r) for key, (r, _) in mem.items()] for mem in lvl.memory],
@@ -770,10 +781,19 @@ class Discovery:
         for name, lvl in self._levels().items():
             saved = state["levels"][name]
             tokens = tuple(token_from_text(t) for t in saved["tokens"])
+            # States written before "generators" was saved hold one replay memory per generator.
+            k = saved.get("generators", len(saved["memory"]))
+            if len(saved["memory"]) != k:
+                raise DiscoveryError(f"{p}: the {name} level records {k} generators but holds the replay memory "
+                                     f"of {len(saved['memory'])}; the state file is inconsistent")
             # The saved library may hold warm-start constants: rebuild the level on it.
-            lvl = _Level(TokenLibrary(tokens, saved["max_length"], lvl.lib.min_length), lvl.bank.k, cfg, self.torch_rng)
+            lvl = _Level(TokenLibrary(tokens, saved["max_length"], lvl.lib.min_length), k, cfg, self.torch_rng)
             setattr(self, name, lvl)
-            lvl.bank.load_state_dict(saved["bank"])
+            try:
+                lvl.bank.load_state_dict(saved["bank"])
+            except RuntimeError as exc:  # torch's report of mismatched shapes, many lines long
+                raise DiscoveryError(f"{p}: the {name} level's saved generator weights do not fit {k} generators "
+                                     f"over {len(tokens)} tokens ({str(exc).splitlines()[-1].strip()[:200]})") from None
             lvl.pg.load_state_dict(saved["pg"])
             lvl.memory = [{key: (r, Tree.from_prefix(key)) for key, r in mem} for mem in saved["memory"]]
         self.iteration = state["iteration"]
