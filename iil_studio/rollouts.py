@@ -15,8 +15,6 @@ scene (or :func:`body_positions`, for the Rerun recording) draws them at any siz
 from __future__ import annotations
 
 import json
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, SupportsFloat
@@ -25,6 +23,7 @@ import gymnasium as gym
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
+from iil_studio.symbolic.files import read_npz
 
 __all__ = ["ROLLOUT_FORMAT", "Rollout", "RolloutError", "RolloutRecorder", "body_positions", "load_rollout"]
 
@@ -127,15 +126,7 @@ def load_rollout(path: str | Path) -> Rollout:
     where = f"rollout file {path}"
     if not path.is_file():
         raise RolloutError(f"{where}: {'is a folder' if path.is_dir() else 'no such file'}")
-    if not zipfile.is_zipfile(path):
-        # np.load would try the file as a pickle or a .npy and say so, which misleads.
-        raise RolloutError(f"{where}: not a readable .npz (not a zip archive)")
-    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile, EOFError, zlib.error, RuntimeError) as exc:
-        raise RolloutError(f"{where}: not a readable .npz ({exc})") from None
+    arrays = read_npz(path, RolloutError, where)
     try:
         meta = json.loads(arrays.pop("meta").tobytes().decode())
     except (KeyError, UnicodeDecodeError, json.JSONDecodeError):

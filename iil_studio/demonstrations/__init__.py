@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import io
 import json
-import zipfile
-import zlib
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -36,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.files import atomic_write
+from iil_studio.symbolic.files import atomic_write, read_npz
 from iil_studio.symbolic.tree import InputSpace
 from iil_studio.tasks import TASKS, get_task
 
@@ -197,15 +195,7 @@ def load_demonstrations(path: str | Path) -> Demonstrations:
     if not p.is_file():
         raise DemonstrationError(f"{where}: {'is a folder' if p.is_dir() else 'no such file'}, "
                                  "expected a demonstrations .npz")
-    if not zipfile.is_zipfile(p):
-        # np.load would try the file as a pickle and say so, which misleads.
-        raise DemonstrationError(f"{where}: not a readable .npz file (not a zip archive)")
-    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
-    try:
-        with np.load(p, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, RuntimeError) as exc:
-        raise DemonstrationError(f"{where}: not a readable .npz file ({exc})") from None
+    arrays = read_npz(p, DemonstrationError, where)
     meta_arr = arrays.pop("metadata", None)
     if meta_arr is None or meta_arr.dtype.kind != "U" or meta_arr.ndim != 0:
         raise DemonstrationError(f"{where}: not an iIL Studio demonstrations file (no metadata string); "

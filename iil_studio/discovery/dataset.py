@@ -10,15 +10,13 @@ from __future__ import annotations
 
 import csv
 import io
-import zipfile
-import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.files import atomic_write
+from iil_studio.symbolic.files import atomic_write, read_npz
 from iil_studio.symbolic.tree import InputSpace
 
 
@@ -117,15 +115,7 @@ def _names_or_default(names: object, q: int, where: str) -> InputSpace:
 
 def _load_npz(path: Path) -> CostDataset:
     where = str(path)
-    if path.is_file() and not zipfile.is_zipfile(path):
-        # np.load would try the file as a pickle and say so, which misleads.
-        raise DatasetError(f"{where}: not a readable .npz file (not a zip archive)")
-    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, RuntimeError) as exc:
-        raise DatasetError(f"{where}: not a readable .npz file ({exc})") from None
+    arrays = read_npz(path, DatasetError, where)
     if "X" in arrays and "y" in arrays:
         X, c = arrays["X"], arrays["y"]
     elif {"obs", "act", "cost"} <= arrays.keys():

@@ -33,10 +33,14 @@ from __future__ import annotations
 import json
 import os
 import secrets
+import zipfile
+import zlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.text import to_infix
@@ -362,6 +366,29 @@ def load_reward(path: str | os.PathLike[str]) -> RewardFile:
 
 
 # -- writing ----------------------------------------------------------------------------
+
+
+def read_npz(path: str | os.PathLike[str], error: type[Exception], where: str) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` file at ``path``, read at once with pickles refused.
+
+    A file that is not one — not a zip archive, a damaged member, a truncated archive —
+    raises ``error(f"{where}: not a readable .npz file (REASON)")`` rather than the
+    exception numpy, zipfile or zlib would raise.
+
+    :param path: the file.
+    :param error: the caller's exception class.
+    :param where: how the message names the file.
+    """
+    p = Path(path)
+    if p.is_file() and not zipfile.is_zipfile(p):
+        # np.load would try the file as a pickle or a .npy and say so, which misleads.
+        raise error(f"{where}: not a readable .npz file (not a zip archive)")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            return {k: z[k] for k in z.files}
+    # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
+    except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, RuntimeError) as exc:
+        raise error(f"{where}: not a readable .npz file ({exc})") from None
 
 
 def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:

@@ -41,7 +41,6 @@ import os
 import re
 import shutil
 import uuid
-import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -51,7 +50,7 @@ import numpy as np
 
 from iil_studio.symbolic.edits import utc_now
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.files import RewardFile, atomic_write, load_reward, save_reward
+from iil_studio.symbolic.files import RewardFile, atomic_write, load_reward, read_npz, save_reward
 from iil_studio.symbolic.tree import InputSpace, Reward
 
 __all__ = ["DEFAULT_ROOT", "SESSION_FORMAT", "RewardVersion", "Session", "SessionError"]
@@ -428,10 +427,10 @@ class Session:
         """``(X, cost, version)`` of the stored cost dataset, or ``None`` before the first."""
         if not self.dataset_path.exists():
             return None
+        z = read_npz(self.dataset_path, SessionError, f"cost dataset {self.dataset_path}")
         try:
-            with np.load(self.dataset_path, allow_pickle=False) as z:
-                return z["X"], z["y"], int(z["version"])
-        except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+            return z["X"], z["y"], int(z["version"])
+        except (KeyError, TypeError, ValueError) as exc:
             raise SessionError(f"{self.dataset_path}: unreadable cost dataset ({exc})") from None
 
     # -- rollouts, checkpoints, recording ----------------------------------------------------
