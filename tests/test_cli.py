@@ -154,4 +154,50 @@ def test_score_reads_the_columns_by_the_reward_files_input_names(tmp_path, capsy
     # Data without names: nothing to match, the columns are read by position.
     assert main(["score", str(tmp_path / "speed.json"), str(tmp_path / "unnamed.npz")]) == 0
     captured = capsys.readouterr()
-    assert "has no input names; the tree reads the columns by position" in captured.err and "tree: s0" in captured.out
+    assert "has no input names; the reward reads the columns by position" in captured.err and "tree: s0" in captured.out
+
+
+def test_warm_start_reads_the_columns_by_the_reward_files_input_names(tmp_path, capsys):
+    from iil_studio.symbolic.files import save_reward
+    from iil_studio.symbolic.text import parse
+    from iil_studio.symbolic.tree import InputSpace
+
+    rng = np.random.default_rng(0)
+    h, s = rng.normal(size=400), rng.normal(size=400)
+    cost = np.sin(s) * np.cos(h) + s
+    data = tmp_path / "d.csv"
+    data.write_text("height,speed,cost\n" + "".join(f"{a:.17g},{b:.17g},{c:.17g}\n" for a, b, c in zip(h, s, cost)))
+    # Saved with the columns the other way round: by position the tree would read height as speed.
+    saved = InputSpace(("speed", "height"))
+    save_reward(tmp_path / "warm.json", parse("sin(speed) * cos(height) + speed", saved), saved)
+    out = tmp_path / "best.json"
+    common = ["--flat", "--ops", "add,mul,sin,cos", "--quiet", "--budget-seconds", "60", "--iterations", "1"]
+    assert main(["discover", str(data), "--warm-start", str(tmp_path / "warm.json"), "--out", str(out), *common]) == 0
+    best = load_reward(out)
+    assert best.inputs.names == ("height", "speed")
+    from iil_studio.symbolic.evaluate import evaluate
+
+    np.testing.assert_allclose(evaluate(best.reward, np.stack([h, s], axis=1)), cost, rtol=1e-5, atol=1e-5)
+    capsys.readouterr()
+    other = InputSpace(("speed", "angle"))
+    save_reward(tmp_path / "angle.json", parse("angle * speed", other), other)
+    assert main(["discover", str(data), "--warm-start", str(tmp_path / "angle.json"), *common]) == 2
+    assert f"reads inputs (speed, angle); {data} has (height, speed), without angle" in capsys.readouterr().err
+
+
+def test_a_hierarchical_reward_file_reads_other_data_by_name():
+    from iil_studio.symbolic.files import RewardFile
+    from iil_studio.symbolic.text import parse
+    from iil_studio.symbolic.tree import HierarchicalReward, InputSpace
+
+    saved = InputSpace(("speed", "height", "angle"))
+    reward = HierarchicalReward(parse("greater_than(x1, angle)", saved, max_ref=1), (parse("speed + 2 * height", saved),),
+                                n_inputs=3)
+    data = InputSpace(("angle", "torque", "height", "speed"))
+    moved, warning = RewardFile(reward, saved).reading(data, "data", "r.json")
+    assert warning is None and isinstance(moved, HierarchicalReward) and moved.n_inputs == 4
+    assert moved.hi.prefix() == parse("greater_than(x1, angle)", data, max_ref=1).prefix()
+    assert moved.lo[0].prefix() == parse("speed + 2 * height", data).prefix()
+    # The same reward on unnamed data keeps its indices and says so.
+    same, warning = RewardFile(reward, saved).reading(InputSpace.default(3), "plain.npz", "r.json")
+    assert same is reward and warning == "plain.npz has no input names; the reward reads the columns by position"

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from iil_studio.cli import check_output, positive_int, positive_seconds, seed_int
@@ -33,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                       help="one HI and K LO generators, Algorithm 1 (default)")
     p.add_argument("--update-rule", choices=["risk_seeking", "reinforce"], default=None)
     p.add_argument("--fit-constants", action="store_true", help="refine float constants of the best trees (scipy)")
-    p.add_argument("--warm-start", type=Path, default=None, help="reward JSON to start from")
+    p.add_argument("--warm-start", type=Path, default=None,
+                   help="reward JSON to start from; its trees read the data's columns by their input names")
     p.add_argument("--checkpoint", type=Path, default=None, help="save the search state here when it stops")
     p.add_argument("--resume", type=Path, default=None, help="continue a search saved with --checkpoint")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -83,7 +85,9 @@ def _run_with_progress(dataset: CostDataset, cfg: DiscoveryConfig, args: argpars
     if args.warm_start is not None:
         from iil_studio.symbolic.files import load_reward
 
-        warm = load_reward(args.warm_start).reward
+        warm, warning = load_reward(args.warm_start).reading(dataset.inputs, dataset.source, str(args.warm_start))
+        if warning is not None:
+            print(f"iil-studio discover: warning: {warning}", file=sys.stderr)
     if args.resume is not None:
         if warm is not None:
             raise RewardError("give either --warm-start or --resume, not both")

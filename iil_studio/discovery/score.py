@@ -14,10 +14,10 @@ import sys
 from pathlib import Path
 
 from iil_studio.discovery.command import format_metrics
-from iil_studio.discovery.dataset import CostDataset, load_dataset
+from iil_studio.discovery.dataset import load_dataset
 from iil_studio.discovery.training_signal import fit_metrics
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.tree import InputSpace, Tree, Var, as_tree
+from iil_studio.symbolic.tree import as_tree
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -44,8 +44,10 @@ def run(args: argparse.Namespace) -> int:
     else:
         from iil_studio.symbolic.files import load_reward
 
-        saved = load_reward(args.files[0])
-        tree = _by_name(as_tree(saved.reward), saved.inputs, dataset, args.files[0])
+        reward, warning = load_reward(args.files[0]).reading(dataset.inputs, dataset.source, args.files[0])
+        if warning is not None:
+            print(f"iil-studio score: warning: {warning}", file=sys.stderr)
+        tree = as_tree(reward)
     out_of_range = sorted(j for j in tree.variables() if j >= dataset.q)
     if out_of_range:
         raise RewardError(f"the tree uses input s{out_of_range[0]}, but {dataset.source} has {dataset.q} inputs")
@@ -58,19 +60,3 @@ def run(args: argparse.Namespace) -> int:
         args.json_path.write_text(json.dumps({"tree": to_infix(tree, dataset.inputs), **m.as_dict()}, indent=2))
     return 0
 
-
-def _by_name(tree: Tree, saved: InputSpace, dataset: CostDataset, where: str) -> Tree:
-    """``tree``, whose inputs are named by ``saved``, reading the ``dataset`` columns of the same names."""
-    unnamed = (saved == InputSpace.default(saved.size), dataset.inputs == InputSpace.default(dataset.q))
-    if any(unnamed):
-        if not all(unnamed):
-            print(f"iil-studio score: warning: {where if unnamed[0] else dataset.source} has no input names; "
-                  "the tree reads the columns by position", file=sys.stderr)
-        return tree
-    used = [saved.name(j) for j in sorted(tree.variables())]
-    missing = [name for name in used if name not in dataset.inputs.names]
-    if missing:
-        raise RewardError(f"reward file {where} reads inputs ({', '.join(used)}); {dataset.source} has "
-                          f"({', '.join(dataset.inputs.names)}), without {', '.join(missing)}")
-    column = {name: j for j, name in enumerate(dataset.inputs.names)}
-    return Tree(tuple(Var(column[saved.name(t.index)]) if isinstance(t, Var) else t for t in tree.tokens))

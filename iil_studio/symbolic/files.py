@@ -44,7 +44,7 @@ import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.text import to_infix
-from iil_studio.symbolic.tree import HierarchicalReward, InputSpace, Reward, Tree, TreeRules
+from iil_studio.symbolic.tree import HierarchicalReward, InputSpace, Reward, Tree, TreeRules, Var
 
 #: The value of the ``"format"`` field of every reward file.
 FORMAT_TAG = "iil-studio/reward"
@@ -74,6 +74,46 @@ class RewardFile:
     reward: Reward
     inputs: InputSpace
     metadata: dict[str, Any] = field(default_factory=dict)
+
+    def reading(self, inputs: InputSpace, source: str, where: str) -> tuple[Reward, str | None]:
+        """The reward reading the columns of ``inputs`` (another data set's, e.g.) by the
+        names it was saved with, wherever those stand there.
+
+        A reward saved on one task's data and used on data whose columns are ordered
+        differently, or hold more inputs, would otherwise read the wrong columns in silence.
+        Where either side has only the default names ``s0 …`` there is nothing to match and
+        the columns are read by position.
+
+        :param inputs: the input names of the data the reward will read.
+        :param source: how messages name that data.
+        :param where: how messages name this file.
+        :return: the reward, and a warning when only one side has names (else ``None``).
+        :raises RewardError: the reward reads a name ``inputs`` lacks.
+        """
+        unnamed = (self.inputs == InputSpace.default(self.inputs.size), inputs == InputSpace.default(inputs.size))
+        if any(unnamed):
+            warning = None
+            if not all(unnamed):
+                warning = (f"{where if unnamed[0] else source} has no input names; "
+                           "the reward reads the columns by position")
+            return self.reward, warning
+        trees = [self.reward.hi, *self.reward.lo] if isinstance(self.reward, HierarchicalReward) else [self.reward]
+        used = [self.inputs.name(j) for j in sorted(set().union(*(t.variables() for t in trees)))]
+        column = {name: j for j, name in enumerate(inputs.names)}
+        missing = [name for name in used if name not in column]
+        if missing:
+            raise RewardError(f"reward file {where} reads inputs ({', '.join(used)}); {source} has "
+                              f"({', '.join(inputs.names)}), without {', '.join(missing)}")
+
+        def moved(tree: Tree) -> Tree:
+            return Tree(tuple(Var(column[self.inputs.name(t.index)]) if isinstance(t, Var) else t
+                              for t in tree.tokens))
+
+        if isinstance(self.reward, HierarchicalReward):
+            r = self.reward
+            return HierarchicalReward(moved(r.hi), tuple(moved(lo) for lo in r.lo), r.hi_max_length,
+                                      r.lo_max_length, inputs.size), None
+        return moved(self.reward), None
 
 
 # -- encoding ---------------------------------------------------------------------------
