@@ -129,7 +129,7 @@ def test_foreign_or_damaged_teacher_files_are_refused(tmp_path):
     from iil_studio.demonstrations import bundled_teacher
     from iil_studio.demonstrations.teacher import load_teacher
 
-    with pytest.raises(DemonstrationError, match="not a Stable-Baselines3 PPO file .No data found"):
+    with pytest.raises(DemonstrationError, match="not a Stable-Baselines3 model file .*no item named 'data'"):
         load_teacher(bundled_demonstrations("Hopper-v5"), "Hopper-v5")
     good = bundled_teacher("Hopper-v5").with_name("Hopper-v5-teacher-vecnormalize.pkl").read_bytes()
     zip_path, pkl_path = _teacher_copy(tmp_path, good[: len(good) // 2])
@@ -139,6 +139,51 @@ def test_foreign_or_damaged_teacher_files_are_refused(tmp_path):
     pkl_path.write_bytes(walker.read_bytes())
     with pytest.raises(DemonstrationError, match=r"not observation statistics for Hopper-v5 .*\(17,\) != \(11,\)"):
         load_teacher(zip_path, "Hopper-v5")
+
+
+def test_a_teacher_of_another_algorithm_on_raw_observations_is_recorded(tmp_path, capsys):
+    from stable_baselines3 import SAC
+
+    model = SAC("MlpPolicy", "InvertedPendulum-v5", learning_starts=50, batch_size=32, seed=0, device="cpu")
+    model.learn(100)
+    zip_path = tmp_path / "sac.zip"
+    model.save(zip_path)
+    common = ["expert", "--env", "InvertedPendulum-v5", "--teacher", str(zip_path), "--transitions", "200",
+              "--eval-episodes", "1", "--quiet"]
+    # Whether it normalises is not in the zip: without statistics it must be said, not guessed.
+    assert main([*common, "--out", str(tmp_path / "refused")]) == 2
+    assert "its observation statistics" in capsys.readouterr().err and not (tmp_path / "refused").exists()
+    assert main([*common, "--teacher-raw-observations", "--out", str(tmp_path / "out")]) == 0
+    demos = load_demonstrations(tmp_path / "out" / "InvertedPendulum-v5.npz")
+    assert demos.metadata["teacher_algorithm"].startswith("SAC ") and len(demos.obs) == 200
+    act, _ = model.predict(demos.obs[:5], deterministic=True)
+    np.testing.assert_allclose(demos.act[:5], act, atol=1e-5)  # one batch against one row at a time
+    capsys.readouterr()
+    # Only with --teacher: a trained teacher has its own statistics.
+    assert main(["expert", "--env", "InvertedPendulum-v5", "--teacher-raw-observations", "--out", str(tmp_path)]) == 2
+    assert "give it with --teacher" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["PPO", "A2C", "TRPO", "TD3", "DDPG", "TQC"])
+def test_a_saved_model_loads_with_its_own_algorithm(tmp_path, name):
+    import sb3_contrib
+    import stable_baselines3
+
+    from iil_studio.demonstrations.teacher import load_teacher
+
+    cls = getattr(stable_baselines3, name, None) or getattr(sb3_contrib, name)
+    cls("MlpPolicy", "InvertedPendulum-v5", device="cpu").save(tmp_path / "m.zip")
+    assert type(load_teacher(tmp_path / "m.zip", "InvertedPendulum-v5", raw_observations=True).model) is cls
+
+
+def test_a_model_that_is_no_policy_is_refused_by_its_class(tmp_path):
+    from iil_studio.demonstrations.teacher import load_teacher
+
+    path = tmp_path / "dqn.zip"
+    with zipfile.ZipFile(path, "w") as z:
+        z.writestr("data", json.dumps({"policy_class": {"__module__": "stable_baselines3.dqn.policies"}}))
+    with pytest.raises(DemonstrationError, match="a policy of stable_baselines3.dqn.policies; a teacher is a model of "):
+        load_teacher(path, "Hopper-v5", raw_observations=True)
 
 
 def test_expert_refuses_a_negative_evaluation_interval(tmp_path, capsys):

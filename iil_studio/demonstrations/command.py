@@ -6,7 +6,10 @@ observation statistics), where ``<env>`` is the task's dense base environment, a
 the metadata. Every output path is checked before training starts, and the teacher is saved
 as soon as it is trained, so a failure later does not cost the training. ``--teacher ZIP``
 records from a saved teacher instead of training one, e.g. to record more transitions for
-the paper's amount-of-data study (section 4.4.5).
+the paper's amount-of-data study (section 4.4.5), or from a model of your own: any saved
+Stable-Baselines3 PPO, A2C, TRPO, SAC, TD3, DDPG or TQC model, with its ``VecNormalize``
+statistics beside it or given by ``--teacher-stats``, or ``--teacher-raw-observations`` for one
+trained without them.
 
 Shipped demonstrations (``iil_studio/data/demonstrations/<env>.npz``, found by
 :func:`iil_studio.demonstrations.bundled_demonstrations`) are made by recording into a
@@ -38,6 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="evaluate the teacher every N training steps and keep the best policy (default 50000; 0: keep the last)")
     p.add_argument("--teacher", type=Path, default=None, metavar="ZIP",
                    help="record from this saved teacher .zip instead of training ('bundled': the one that ships for ENV)")
+    stats = p.add_mutually_exclusive_group()
+    stats.add_argument("--teacher-stats", type=Path, default=None, metavar="PKL",
+                       help="the teacher's VecNormalize statistics (default: the -vecnormalize.pkl beside its zip)")
+    stats.add_argument("--teacher-raw-observations", action="store_true",
+                       help="the teacher was trained on raw observations, without VecNormalize")
     p.add_argument("--threads", type=positive_int, default=1, metavar="T",
                    help="PyTorch threads (default 1: small MLPs train fastest on one thread)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -54,6 +62,8 @@ def run(args: argparse.Namespace) -> int:
     spec = get_task(args.env)
     if args.teacher is not None and args.steps is not None:
         raise UserError("--steps trains a new teacher; leave it out with --teacher")
+    if args.teacher is None and (args.teacher_stats is not None or args.teacher_raw_observations):
+        raise UserError("--teacher-stats and --teacher-raw-observations describe a saved teacher; give it with --teacher")
     demos_path = args.out / f"{spec.base_env}.npz"
     outputs = [demos_path, *(teacher_files(args.out, spec.base_env) if args.teacher is None else ())]
     # Before training and recording, not after: an unwritable output would lose them.
@@ -67,7 +77,8 @@ def run(args: argparse.Namespace) -> int:
             from iil_studio.demonstrations import bundled_teacher
 
             args.teacher = bundled_teacher(spec.base_env)
-        teacher = load_teacher(args.teacher, spec.base_env)
+        teacher = load_teacher(args.teacher, spec.base_env, stats=args.teacher_stats,
+                               raw_observations=args.teacher_raw_observations)
     else:
         log = None if args.quiet else (lambda line: print(line, flush=True))
         teacher = train_teacher(spec.env_id, args.steps, seed=args.seed, progress_bar=not args.quiet,

@@ -1,4 +1,5 @@
-"""PPO teachers and the recording of their demonstrations.
+"""PPO teachers and the recording of their demonstrations (from those or from any saved
+Stable-Baselines3 model, see :func:`load_teacher`).
 
 The paper's expert "is a teacher policy (PPO) that has been trained to achieve a
 near-optimal solution". A teacher always trains on the dense base environment of a task
@@ -43,6 +44,7 @@ from iil_studio.tasks import get_task
 
 if TYPE_CHECKING:
     from stable_baselines3 import PPO
+    from stable_baselines3.common.base_class import BaseAlgorithm
     from stable_baselines3.common.vec_env import VecNormalize
 
 
@@ -128,9 +130,9 @@ def teacher_config(env_id: str) -> TeacherConfig:
 
 @dataclass
 class Teacher:
-    """A trained PPO policy and the observation statistics it normalises its input with.
+    """A trained policy and the observation statistics it normalises its input with.
 
-    :param model: the Stable-Baselines3 PPO model.
+    :param model: the Stable-Baselines3 model (PPO for the teachers this tool trains).
     :param env_id: the dense Gymnasium environment it was trained on.
     :param normalizer: the ``VecNormalize`` of training (frozen), or ``None``.
     :param config: the hyper-parameters it was trained with, when known.
@@ -138,7 +140,7 @@ class Teacher:
     :param evaluations: (step, mean deterministic return) of each evaluation in training.
     """
 
-    model: PPO
+    model: BaseAlgorithm
     env_id: str
     normalizer: VecNormalize | None = None
     config: TeacherConfig | None = None
@@ -280,29 +282,72 @@ class _KeepBest(BaseCallback):
             normalizer.obs_rms = self._best["obs_rms"]
 
 
-def load_teacher(path: str | Path, env_id: str) -> Teacher:
-    """Load a teacher written by :meth:`Teacher.save`, with the observation statistics in the
-    ``-vecnormalize.pkl`` beside the zip. The statistics are required: every teacher this
-    tool trains normalises its input (:attr:`TeacherConfig.normalize`), and the zip does not
-    say whether it does, so a policy without them would silently act on unscaled observations.
-    SB3 files hold pickled objects: load only teachers you trust.
+#: The algorithm that loads a teacher, by the module of its policy class (which SB3 writes
+#: in the zip's ``data``). DDPG uses TD3's policies; PPO, A2C and sb3-contrib's TRPO share
+#: ``ActorCriticPolicy`` and are told apart by their own hyper-parameters (:func:`_teacher_class`).
+TEACHER_ALGORITHMS = {
+    "stable_baselines3.common.policies": ("stable_baselines3", "PPO"),
+    "stable_baselines3.ppo.policies": ("stable_baselines3", "PPO"),
+    "stable_baselines3.sac.policies": ("stable_baselines3", "SAC"),
+    "stable_baselines3.td3.policies": ("stable_baselines3", "TD3"),
+    "sb3_contrib.tqc.policies": ("sb3_contrib", "TQC"),
+}
 
-    :param path: the ``.zip`` of the PPO model.
+
+def _teacher_class(path: Path) -> type:
+    """The SB3 class that loads the model at ``path``, from its policy's module."""
+    import importlib
+
+    try:
+        with zipfile.ZipFile(path) as z:
+            data = json.loads(z.read("data"))
+        policy = data.get("policy_class", {})
+    except (zipfile.BadZipFile, zlib.error, KeyError, ValueError, OSError, AttributeError) as exc:
+        raise DemonstrationError(f"{path}: not a Stable-Baselines3 model file ({exc})") from None
+    module = policy.get("__module__") if isinstance(policy, dict) else None
+    if module not in TEACHER_ALGORITHMS:
+        raise DemonstrationError(f"{path}: a policy of {module or 'an unknown module'}; a teacher is a model of "
+                                 "PPO, A2C, TRPO, SAC, TD3, DDPG or TQC")
+    package, name = TEACHER_ALGORITHMS[module]
+    if module == "stable_baselines3.common.policies":
+        package, name = ("sb3_contrib", "TRPO") if "cg_max_steps" in data else (
+            ("stable_baselines3", "PPO") if "clip_range" in data else ("stable_baselines3", "A2C"))
+    elif name == "TD3" and data.get("policy_delay") == 1 and data.get("target_noise_clip") == 0.0:
+        name = "DDPG"  # how DDPG's constructor sets up TD3
+    return getattr(importlib.import_module(package), name)
+
+
+def load_teacher(path: str | Path, env_id: str, *, stats: str | Path | None = None,
+                 raw_observations: bool = False) -> Teacher:
+    """Load a teacher: a Stable-Baselines3 model (PPO, A2C, TRPO, SAC, TD3, DDPG or TQC, told
+    apart by its policy) and the ``VecNormalize`` statistics it normalises its observations
+    with. The statistics are required unless ``raw_observations`` says the teacher was
+    trained on raw observations: the zip does not say whether it normalises, and a policy
+    without its statistics would silently act on unscaled observations. SB3 files hold
+    pickled objects: load only teachers you trust.
+
+    :param path: the model's ``.zip`` (:meth:`Teacher.save` writes one).
     :param env_id: the task it acts in; its spaces must match the model's.
+    :param stats: the statistics file (default: ``<zip stem>-vecnormalize.pkl`` beside the zip,
+        as :meth:`Teacher.save` writes it).
+    :param raw_observations: the teacher takes raw observations; no statistics are read.
     :raises DemonstrationError: naming the file, for a missing, foreign or damaged model or
         statistics file, or one made for other spaces.
     """
-    from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
     path = Path(path)
     base = get_task(env_id).base_env
+    if raw_observations and stats is not None:
+        raise DemonstrationError("give either the teacher's observation statistics or raw observations, not both")
     if not path.is_file():
         raise DemonstrationError(f"{path}: {'is a folder, not a teacher file' if path.is_dir() else 'no such teacher file'}")
+    algorithm = _teacher_class(path)
     try:  # SB3 asserts that the zip holds its "data" member
-        model = PPO.load(path, device="cpu")
-    except (zipfile.BadZipFile, zlib.error, KeyError, ValueError, RuntimeError, EOFError, OSError, AssertionError) as exc:
-        raise DemonstrationError(f"{path}: not a Stable-Baselines3 PPO file ({exc})") from None
+        model = algorithm.load(path, device="cpu")
+    except (zipfile.BadZipFile, zlib.error, KeyError, ValueError, RuntimeError, EOFError, OSError, AssertionError,
+            TypeError) as exc:
+        raise DemonstrationError(f"{path}: not a readable Stable-Baselines3 {algorithm.__name__} file ({exc})") from None
     env = gym.make(base)
     try:
         for what, mine, theirs in (("observation", env.observation_space, model.observation_space),
@@ -312,10 +357,13 @@ def load_teacher(path: str | Path, env_id: str) -> Teacher:
                                          f"{base}'s has {mine.shape}")
     finally:
         env.close()
-    stats = _normalizer_path(path)
+    if raw_observations:
+        return Teacher(model, base)
+    stats = _normalizer_path(path) if stats is None else Path(stats)
     if not stats.is_file():
         raise DemonstrationError(f"{path}: its observation statistics {stats} are missing; the teacher normalises "
-                                 "its input with them (keep the .pkl that was saved beside the .zip)")
+                                 "its input with them (keep the .pkl that was saved beside the .zip; a teacher trained "
+                                 "on raw observations loads with raw_observations=True, --teacher-raw-observations)")
     venv = DummyVecEnv([lambda: gym.make(base)])
     try:
         normalizer = VecNormalize.load(str(stats), venv)
@@ -408,7 +456,8 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
         "teacher_mean_return": float(np.mean(returns)),
         "teacher_std_return": float(np.std(returns)),
         "teacher_eval_episodes": eval_episodes,
-        "teacher_algorithm": "PPO (stable-baselines3), deterministic actions",
+        "teacher_algorithm": f"{type(teacher.model).__name__} ({type(teacher.model).__module__.split('.')[0].replace('_', '-')}), "
+                             "deterministic actions",
         "teacher_hyperparameters": asdict(teacher.config) if teacher.config else None,
         "steps_trained": teacher.steps_trained,
         "teacher_selected_step": teacher.selected_step,
