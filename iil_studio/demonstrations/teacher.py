@@ -445,6 +445,8 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
     done = np.array([st.terminated or st.truncated for st in steps])
     returns = evaluate_teacher(teacher, eval_episodes, seed + 1)
     complete = int(done.sum())
+    algorithm = type(teacher.model)
+    package = algorithm.__module__.split(".")[0].replace("_", "-")  # stable-baselines3 or sb3-contrib
     meta: dict[str, Any] = {
         "env_id": spec.base_env,
         "task": task or spec.base_env,
@@ -456,8 +458,7 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
         "teacher_mean_return": float(np.mean(returns)),
         "teacher_std_return": float(np.std(returns)),
         "teacher_eval_episodes": eval_episodes,
-        "teacher_algorithm": f"{type(teacher.model).__name__} ({type(teacher.model).__module__.split('.')[0].replace('_', '-')}), "
-                             "deterministic actions",
+        "teacher_algorithm": f"{algorithm.__name__} ({package}), deterministic actions",
         "teacher_hyperparameters": asdict(teacher.config) if teacher.config else None,
         "steps_trained": teacher.steps_trained,
         "teacher_selected_step": teacher.selected_step,
