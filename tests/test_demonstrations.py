@@ -162,6 +162,9 @@ def test_a_teacher_of_another_algorithm_on_raw_observations_is_recorded(tmp_path
     # Only with --teacher: a trained teacher has its own statistics.
     assert main(["expert", "--env", "InvertedPendulum-v5", "--teacher-raw-observations", "--out", str(tmp_path)]) == 2
     assert "give it with --teacher" in capsys.readouterr().err
+    assert main(["expert", "--env", "Hopper-v5", "--teacher", "bundled", "--teacher-raw-observations",
+                 "--out", str(tmp_path / "bundled")]) == 2
+    assert "the bundled teacher normalises" in capsys.readouterr().err and not (tmp_path / "bundled").exists()
 
 
 @pytest.mark.parametrize("name", ["PPO", "A2C", "TRPO", "TD3", "DDPG", "TQC"])

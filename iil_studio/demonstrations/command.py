@@ -76,6 +76,10 @@ def run(args: argparse.Namespace) -> int:
         if str(args.teacher) == "bundled":
             from iil_studio.demonstrations import bundled_teacher
 
+            if args.teacher_stats is not None or args.teacher_raw_observations:
+                raise UserError("the bundled teacher normalises with the statistics that ship beside it; "
+                                "leave out --teacher-stats and --teacher-raw-observations")
+
             args.teacher = bundled_teacher(spec.base_env)
         teacher = load_teacher(args.teacher, spec.base_env, stats=args.teacher_stats,
                                raw_observations=args.teacher_raw_observations)
