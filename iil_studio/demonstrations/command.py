@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--eval-every", type=count_int, default=50_000, metavar="N",
                    help="evaluate the teacher every N training steps and keep the best policy (default 50000; 0: keep the last)")
     p.add_argument("--teacher", type=Path, default=None, metavar="ZIP",
-                   help="record from this saved teacher .zip instead of training ('bundled': the one that ships for ENV)")
+                   help="record from this saved SB3 model .zip (PPO, A2C, TRPO, SAC, TD3, DDPG or TQC) instead of "
+                        "training ('bundled': the one that ships for ENV)")
     stats = p.add_mutually_exclusive_group()
     stats.add_argument("--teacher-stats", type=Path, default=None, metavar="PKL",
                        help="the teacher's VecNormalize statistics (default: the -vecnormalize.pkl beside its zip)")
