@@ -24,7 +24,6 @@ and Stable-Baselines3); this module only reads, checks and writes files.
 
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass, field
 from importlib import resources
@@ -34,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.files import atomic_write, read_npz
+from iil_studio.symbolic.files import read_npz, write_npz
 from iil_studio.symbolic.tree import InputSpace
 from iil_studio.tasks import TASKS, get_task
 
@@ -171,20 +170,8 @@ def save_demonstrations(demos: Demonstrations, path: str | Path) -> Path:
     except (TypeError, ValueError) as exc:
         raise DemonstrationError(f"metadata is not JSON-serialisable: {exc}") from None
     arrays = {name: getattr(demos, name) for name in _FLOAT_ARRAYS + _BOOL_ARRAYS}
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, metadata=np.array(text), **arrays)
-    write_file(path, buffer.getvalue())
+    write_npz(path, DemonstrationError, metadata=np.array(text), **arrays)
     return path
-
-
-def write_file(path: Path, data: bytes) -> None:
-    """Replace ``path`` by ``data`` atomically (:func:`~iil_studio.symbolic.files.atomic_write`);
-    :class:`DemonstrationError` names the file when that fails, leaving an existing one unchanged."""
-    try:
-        atomic_write(path, data)
-    except OSError as exc:
-        raise DemonstrationError(f"{path}: cannot be written ({exc.strerror or exc}); "
-                                 "an existing file there is unchanged") from exc
 
 
 def load_demonstrations(path: str | Path) -> Demonstrations:
@@ -257,5 +244,4 @@ __all__ = [
     "bundled_teacher",
     "load_demonstrations",
     "save_demonstrations",
-    "write_file",
 ]

@@ -39,7 +39,8 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from iil_studio import __version__
-from iil_studio.demonstrations import DemonstrationError, Demonstrations, write_file
+from iil_studio.demonstrations import DemonstrationError, Demonstrations
+from iil_studio.symbolic.files import replace_file
 from iil_studio.tasks import get_task
 
 if TYPE_CHECKING:
@@ -170,7 +171,7 @@ class Teacher:
             # The bytes VecNormalize.save writes, which opens the file in place instead.
             contents[pkl_path] = pickle.dumps(self.normalizer)
         for path, data in contents.items():
-            write_file(path, data)
+            replace_file(path, data, DemonstrationError)
         return list(contents)
 
 

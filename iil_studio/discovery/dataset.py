@@ -9,14 +9,13 @@ columns of (obs, act) in order; their names come from the file (``input_names`` 
 from __future__ import annotations
 
 import csv
-import io
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
-from iil_studio.symbolic.files import atomic_write, read_npz
+from iil_studio.symbolic.files import read_npz, write_npz
 from iil_studio.symbolic.tree import InputSpace
 
 
@@ -96,12 +95,7 @@ class CostDataset:
     def save_npz(self, path: str | Path) -> None:
         """Write to ``path`` as ``.npz`` with ``X``, ``y`` and ``input_names``, replacing an
         existing file atomically (a failed write raises :class:`DatasetError` and leaves it as it was)."""
-        buffer = io.BytesIO()
-        np.savez_compressed(buffer, X=self.X, y=self.cost, input_names=np.array(self.inputs.names))
-        try:
-            atomic_write(path, buffer.getvalue())
-        except OSError as exc:
-            raise DatasetError(f"{path}: cannot be written ({exc.strerror or exc})") from exc
+        write_npz(path, DatasetError, X=self.X, y=self.cost, input_names=np.array(self.inputs.names))
 
 
 def _names_or_default(names: object, q: int, where: str) -> InputSpace:

@@ -30,6 +30,7 @@ half-written.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import secrets
@@ -429,6 +430,26 @@ def read_npz(path: str | os.PathLike[str], error: type[Exception], where: str) -
     # A damaged deflate stream raises zlib.error; an encrypted or unsupported member, RuntimeError.
     except (zipfile.BadZipFile, zlib.error, OSError, ValueError, EOFError, KeyError, RuntimeError) as exc:
         raise error(f"{where}: not a readable .npz file ({exc})") from None
+
+
+def write_npz(path: str | os.PathLike[str], error: type[Exception], **arrays: np.ndarray) -> None:
+    """Write ``arrays`` as a compressed ``.npz`` at ``path``, replaced atomically
+    (:func:`replace_file`); what :func:`read_npz` reads back."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    replace_file(path, buffer.getvalue(), error)
+
+
+def replace_file(path: str | os.PathLike[str], data: bytes, error: type[Exception]) -> None:
+    """:func:`atomic_write`, with a failure raised as ``error`` naming the file.
+
+    :raises error: ``f"{path}: cannot be written (REASON); an existing file there is unchanged"``.
+    """
+    try:
+        atomic_write(path, data)
+    except OSError as exc:
+        raise error(f"{os.fspath(path)}: cannot be written ({exc.strerror or exc}); "
+                    "an existing file there is unchanged") from exc
 
 
 def atomic_write(path: str | os.PathLike[str], data: bytes) -> None:
