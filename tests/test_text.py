@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 import re
+import sys
 import time
 
 import numpy as np
@@ -24,7 +25,7 @@ from iil_studio.symbolic.text import (
     to_latex,
     to_sympy,
 )
-from iil_studio.symbolic.tree import Const, InputSpace, Op, Ref, Tree, Var
+from iil_studio.symbolic.tree import MAX_DEPTH, Const, InputSpace, Op, Ref, Tree, Var
 
 NAMES = InputSpace(("torso_height", "torso_angle", "speed"))
 P = Tree.from_prefix
@@ -304,7 +305,7 @@ ERROR_CASES = [
     ("!speed", 0, 0, "'!'"),
     ("speed < 1 < 2", 0, 10, "do not chain"),
     ("speed, 1", 0, 5, "',' outside"),
-    ("(" * 150 + "speed" + ")" * 150, 0, 101, "nested more than 100 levels"),
+    ("(" * 250 + "speed" + ")" * 250, 0, 201, "nested more than 200 levels"),
 ]
 
 
@@ -366,13 +367,37 @@ def test_max_ref_must_be_an_integer() -> None:
     assert parse("x1", max_ref=np.int64(1)) == P("x1")
 
 
-def test_parse_reads_exactly_100_nested_levels() -> None:
-    for opening, closing, height in (("(", ")", 0), ("sin(", ")", 100), ("-", "", 100)):
-        assert parse(opening * 100 + "s0" + closing * 100).height == height
-        with pytest.raises(RewardError, match="nested more than 100 levels"):
-            parse(opening * 101 + "s0" + closing * 101)
+def test_parse_reads_exactly_200_nested_levels() -> None:
+    for opening, closing, height in (("(", ")", 0), ("sin(", ")", 200), ("-", "", 200)):
+        assert parse(opening * 200 + "s0" + closing * 200).height == height
+        with pytest.raises(RewardError, match="nested more than 200 levels"):
+            parse(opening * 201 + "s0" + closing * 201)
     deep = P("sin " * 100 + "s0")
     assert parse(to_infix(deep)) == deep
+
+
+def _deep_in_stack(frames: int, call):
+    # Runs ``call`` with ``frames`` more Python frames below it, as a caller deep in a
+    # test runner or a GUI callback would.
+    return call() if frames == 0 else _deep_in_stack(frames - 1, call)
+
+
+@pytest.mark.parametrize("prefix", [
+    "sin " * MAX_DEPTH + "s0",
+    "neg " * MAX_DEPTH + "s0",
+    "sub s0 " * MAX_DEPTH + "s1",  # s0 - (s0 - (...)): the most frames per level
+    "greater_than s0 " * MAX_DEPTH + "s1",
+    "mul s0 " * MAX_DEPTH + "-0.5",
+    "neg mul s0 " * (MAX_DEPTH // 2) + "s1",
+])
+def test_every_tree_as_deep_as_allowed_prints_to_text_that_parses_back(prefix: str) -> None:
+    # Trees may be MAX_DEPTH deep; their text must read back, even from a caller 300
+    # frames deep, and the recursion limit must be as it was afterwards.
+    tree = P(prefix)
+    assert tree.height == MAX_DEPTH
+    limit = sys.getrecursionlimit()
+    assert _deep_in_stack(300, lambda: parse(to_infix(tree))) == tree
+    assert sys.getrecursionlimit() == limit
 
 
 # -- sympy views ---------------------------------------------------------------------------

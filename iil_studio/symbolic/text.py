@@ -53,7 +53,7 @@ import numpy as np
 
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.operators import EXP_MAX, OPERATORS, PROTECT_EPS, Operator, apply_reference
-from iil_studio.symbolic.tree import Const, InputSpace, Op, Ref, Token, Tree, Var
+from iil_studio.symbolic.tree import MAX_DEPTH, Const, InputSpace, Op, Ref, Token, Tree, Var
 
 if TYPE_CHECKING:
     import sympy
@@ -128,9 +128,6 @@ def _print_node(name: str, args: list[_Printed]) -> _Printed:
 def to_infix(tree: Tree, inputs: InputSpace | None = None) -> str:
     """Print ``tree`` as readable infix text that :func:`parse` reads back to the same tree.
 
-    The exception is a tree whose text nests more than 100 levels deep (parentheses,
-    calls, signs): a tree may be 200 levels deep, and parse refuses such text.
-
     :param tree: the tree to print.
     :param inputs: names for the inputs; without it input ``j`` prints as ``s{j}``, and so
         does an input beyond ``inputs.size``.
@@ -150,7 +147,12 @@ _VAR_NAME_RE = re.compile(r"s([0-9]+)")
 _REF_NAME_RE = re.compile(r"x([0-9]+)")
 _NAMED_CONSTANTS = {"pi": math.pi, "e": math.e}
 _NON_FINITE_NAMES = {"inf", "infinity", "nan"}
-_MAX_NESTING = 100
+#: Deepest nesting :func:`parse` reads: each level of a printed tree adds at most one
+#: (a call's arguments, a parenthesised operand or a sign), so every tree :class:`Tree`
+#: accepts prints to text that parses back.
+_MAX_NESTING = MAX_DEPTH
+#: Python frames the parser uses per nesting level, at most (``s0 - (s0 - ...)``: four).
+_FRAMES_PER_LEVEL = 5
 
 _PUNCTUATION = {"+": "op", "-": "op", "*": "op", "/": "op", "(": "(", ")": ")", ",": ","}
 _COMPARISONS = {">": "greater_than", "<": "smaller_than", "==": "equal_to"}
@@ -262,7 +264,7 @@ class _Parser:
         self.inputs = inputs
         self.max_ref = max_ref
         # The whole expression is level 0: each parenthesis, call or sign it is nested in
-        # adds one, so "(" * 100 + "s0" + ")" * 100 is 100 levels deep.
+        # adds one, so "(" * 200 + "s0" + ")" * 200 is 200 levels deep.
         self.depth = -1
 
     @property
@@ -495,8 +497,8 @@ def parse(text: str, inputs: InputSpace | None = None, *, max_ref: int = 0) -> T
     Accepts ``+ - * /``, unary minus, parentheses, ``a > b``, ``a < b``, ``a == b``, every
     operator in call form (``greater_than(torso_height, 1.2)``), numbers (``2``, ``0.5``,
     ``.5``, ``1e-3``), ``pi`` and ``e``, input names of ``inputs``, ``s_j`` and references
-    ``x_k``. Whitespace is ignored, nesting (parentheses, calls, signs) may go 100 levels
-    deep. The function is pure: nothing is changed.
+    ``x_k``. Whitespace is ignored, nesting (parentheses, calls, signs) may go 200 levels
+    deep, as deep as a tree may be. The function is pure: nothing is changed.
 
     :param text: the expression.
     :param inputs: the input names; with it ``s_j`` must satisfy ``j < inputs.size``,
@@ -515,11 +517,42 @@ def parse(text: str, inputs: InputSpace | None = None, *, max_ref: int = 0) -> T
     except TypeError:
         raise RewardError(f"max_ref must be an integer (0: no LO references), got {type(max_ref).__name__}") from None
     try:
-        return Tree(_Parser(text, inputs, max(k, 0)).parse())
+        with _stack_room(_FRAMES_PER_LEVEL * (min(_nesting_bound(text), _MAX_NESTING) + 2)):
+            return Tree(_Parser(text, inputs, max(k, 0)).parse())
     except RecursionError:
-        # Only reachable when the caller is itself deep in the stack: the nesting bound
-        # keeps the parser's own recursion small.
+        # Only reachable if another thread lowered the limit while this one parsed.
         raise RewardError("expression nested too deeply", position=0, expected="a shallower expression") from None
+
+
+def _nesting_bound(text: str) -> int:
+    # Every nesting level opens with "(" or a sign.
+    return text.count("(") + text.count("-")
+
+
+@contextlib.contextmanager
+def _stack_room(frames: int) -> Iterator[None]:
+    """Run the body with at least ``frames`` Python frames below the recursion limit.
+
+    The parser recurses a few frames per nesting level, so text 200 levels deep needs about
+    800: near the default limit of 1000 when the caller (a test runner, a GUI callback) is
+    itself some frames deep. Python 3.11+ runs Python-to-Python calls without growing the
+    C stack, so raising the limit by that much is safe; it is put back afterwards unless
+    another thread changed it meanwhile.
+    """
+    depth, frame = 0, sys._getframe()
+    while frame is not None:
+        depth, frame = depth + 1, frame.f_back
+    limit = sys.getrecursionlimit()
+    if depth + frames <= limit:
+        yield
+        return
+    raised = depth + frames
+    sys.setrecursionlimit(raised)
+    try:
+        yield
+    finally:
+        if sys.getrecursionlimit() == raised:
+            sys.setrecursionlimit(limit)
 
 
 # -- sympy views ---------------------------------------------------------------------------
