@@ -151,7 +151,8 @@ _NON_FINITE_NAMES = {"inf", "infinity", "nan"}
 #: (a call's arguments, a parenthesised operand or a sign), so every tree :class:`Tree`
 #: accepts prints to text that parses back.
 _MAX_NESTING = MAX_DEPTH
-#: Python frames the parser uses per nesting level, at most (``s0 - (s0 - ...)``: four).
+#: Python frames to allow the parser per nesting level: it uses at most four (measured on
+#: ``s0 - (s0 - ...)``, the deepest shape), one more to spare.
 _FRAMES_PER_LEVEL = 5
 
 _PUNCTUATION = {"+": "op", "-": "op", "*": "op", "/": "op", "(": "(", ")": ")", ",": ","}
