@@ -518,6 +518,10 @@ def parse(text: str, inputs: InputSpace | None = None, *, max_ref: int = 0) -> T
     except TypeError:
         raise RewardError(f"max_ref must be an integer (0: no LO references), got {type(max_ref).__name__}") from None
     try:
+        return Tree(_Parser(text, inputs, max(k, 0)).parse())
+    except RecursionError:
+        pass  # deep text and a caller deep in the stack: parse again with room (pure, so safe)
+    try:
         with _stack_room(_FRAMES_PER_LEVEL * (min(_nesting_bound(text), _MAX_NESTING) + 2)):
             return Tree(_Parser(text, inputs, max(k, 0)).parse())
     except RecursionError:
@@ -538,7 +542,8 @@ def _stack_room(frames: int) -> Iterator[None]:
     800: near the default limit of 1000 when the caller (a test runner, a GUI callback) is
     itself some frames deep. Python 3.11+ runs Python-to-Python calls without growing the
     C stack, so raising the limit by that much is safe; it is put back afterwards unless
-    another thread changed it meanwhile.
+    another thread changed it meanwhile. :func:`parse` asks for it only after a first try
+    ran out of stack, since counting the caller's frames costs a few microseconds.
     """
     depth, frame = 0, sys._getframe()
     while frame is not None:
