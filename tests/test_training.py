@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import platform
 import shutil
 import subprocess
 import sys
@@ -247,6 +248,64 @@ def test_resume_continues_where_it_stopped(trained, tmp_path):
     assert len(resumed_session.recording_parts()) == 2
     # Versions continue from the stored ones (no renumbering from 1).
     assert all(v.version > before[-1]["reward_version"] for v in log.of(NewRewardVersion))
+
+
+def test_a_session_records_the_code_it_ran_on(tmp_path):
+    from importlib import metadata
+
+    import iil_studio
+
+    session = Session.create("code", fast_config().to_dict(), tmp_path)
+    software = json.loads((session.folder / "session.json").read_text())["software"]
+    assert software["iil_studio"] == iil_studio.__version__ and software["python"] == platform.python_version()
+    for dist in ("torch", "stable-baselines3", "gymnasium", "mujoco", "numpy"):
+        assert software[dist] == metadata.version(dist), dist
+    root = Path(iil_studio.__file__).resolve().parent.parent
+    if (root / ".git").exists() and shutil.which("git"):
+        head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True,
+                              check=True).stdout.strip()
+        assert software["commit"] == head and isinstance(software["modified"], bool)
+    else:  # installed from a wheel: no checkout of its own
+        assert software["commit"] is None and software["modified"] is None
+
+
+@pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
+def test_only_a_checkout_of_its_own_gives_a_commit(tmp_path):
+    from iil_studio.training.session import _git_commit
+
+    outer = tmp_path / "outer"
+    (outer / "pkg").mkdir(parents=True)
+    none = {"commit": None, "modified": None}
+    assert _git_commit(outer) == none  # not a repository
+    git = ["git", "-C", str(outer), "-c", "user.name=t", "-c", "user.email=t@example.org"]
+    subprocess.run(["git", "init", "-q", str(outer)], check=True)
+    (outer / "f.txt").write_text("a")
+    subprocess.run([*git, "add", "f.txt"], check=True)
+    subprocess.run([*git, "commit", "-qm", "first"], check=True)
+    head = subprocess.run([*git, "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    assert _git_commit(outer) == {"commit": head, "modified": False}
+    (outer / "f.txt").write_text("b")
+    assert _git_commit(outer) == {"commit": head, "modified": True}
+    # A package folder inside someone else's repository (a venv in a project) has no commit.
+    assert _git_commit(outer / "pkg") == none
+
+
+def test_a_resume_on_other_code_names_that_code(trained, tmp_path, monkeypatch):
+    import iil_studio.training.loop as loop_module
+
+    _, session, _, _, _ = trained
+    same, other = tmp_path / "same", tmp_path / "other"
+    shutil.copytree(session.folder, same)
+    shutil.copytree(session.folder, other)
+    TrainingLoop.resume(Session.open(same)).session.release()
+    assert all("software" not in e for e in Session.open(same).events() if e["kind"] == "resume")
+    created = Session.open(other).data["software"]
+    changed = {**created, "commit": "0" * 40, "torch": "9.9.9"}
+    monkeypatch.setattr(loop_module, "code_provenance", lambda: dict(changed))
+    TrainingLoop.resume(Session.open(other)).session.release()
+    resumed = Session.open(other)
+    assert [e["software"] for e in resumed.events() if e["kind"] == "resume"] == [changed]
+    assert resumed.data["software"] == created  # what it was created with stays
 
 
 @pytest.mark.parametrize("name", ["state.json", "agent.zip", "vecnormalize.pkl", "expert_cost.pt", "policy_buffer.npz",

@@ -69,7 +69,7 @@ from iil_studio.symbolic.files import validate_reward
 from iil_studio.symbolic.text import to_infix
 from iil_studio.symbolic.tree import InputSpace, Reward, as_tree, format_path
 from iil_studio.tasks import get_task, make_env
-from iil_studio.training.session import Session
+from iil_studio.training.session import Session, code_provenance
 
 __all__ = [
     "Checkpoint",
@@ -1278,9 +1278,14 @@ class TrainingLoop:
             later = [v.version for v in session.reward_versions()
                      if isinstance(v.metadata.get("step"), int) and v.metadata["step"] > loop.step]
             restart = session.has_checkpoint() and not loop._setup_done
-            if discarded or later or restart:
+            # Other code than the session was created with (or a session from before the
+            # code was recorded): the event names it, since the steps from here ran on it.
+            software = code_provenance()
+            other_code = software != session.data.get("software")
+            if discarded or later or restart or other_code:
                 session.append_event("resume", step=loop.step, discarded_metrics=discarded,
-                                     versions_after_checkpoint=later, stages_restarted=restart)
+                                     versions_after_checkpoint=later, stages_restarted=restart,
+                                     **({"software": software} if other_code else {}))
             if discarded:
                 # The recording's earlier parts cannot be cut: the viewer shows both curves
                 # past this step, so the new part says which of them was trained again.
