@@ -84,7 +84,7 @@ def _git_commit(root: Path) -> dict[str, Any]:
     package folder inside someone else's repository) or git cannot be run."""
     try:
         out = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel", "HEAD"],
-                             capture_output=True, text=True, timeout=10, check=True).stdout.split()
+                             capture_output=True, text=True, timeout=10, check=True).stdout.splitlines()
         if len(out) != 2 or Path(out[0]).resolve() != root.resolve():
             return {"commit": None, "modified": None}
         status = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
