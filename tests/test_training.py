@@ -271,7 +271,7 @@ def test_a_session_records_the_code_it_ran_on(tmp_path):
 
 @pytest.mark.skipif(shutil.which("git") is None, reason="needs git")
 def test_only_a_checkout_of_its_own_gives_a_commit(tmp_path):
-    from iil_studio.training.session import _git_commit
+    from iil_studio.provenance import _git_commit
 
     outer = tmp_path / "outer checkout"  # a space in the path, as in many home folders
     (outer / "pkg").mkdir(parents=True)

@@ -38,8 +38,8 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from iil_studio import __version__
 from iil_studio.demonstrations import DemonstrationError, Demonstrations
+from iil_studio.provenance import code_provenance
 from iil_studio.symbolic.files import replace_file
 from iil_studio.tasks import get_task
 
@@ -466,7 +466,7 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
         "teacher_training_evaluations": teacher.evaluations,
         "seed": seed,
         "date": datetime.now(UTC).isoformat(timespec="seconds"),
-        "versions": _versions(),
+        "versions": code_provenance(),
     }
     # The JSON round trip turns tuples into lists, so a loaded file compares equal.
     return Demonstrations(
@@ -475,15 +475,3 @@ def record_demonstrations(teacher: Teacher, transitions: int = 10_000, seed: int
         terminated=np.array([st.terminated for st in steps]), rewards=np.array([st.reward for st in steps]),
         metadata=json.loads(json.dumps(meta)), source=f"teacher on {spec.base_env}",
     )
-
-
-def _versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {"iil_studio": __version__}
-    for pkg in ("gymnasium", "mujoco", "stable-baselines3", "torch"):
-        try:
-            out[pkg] = version(pkg)
-        except PackageNotFoundError:
-            out[pkg] = "unknown"
-    return out

@@ -60,6 +60,7 @@ from iil_studio.demonstrations import Demonstrations, bundled_demonstrations, lo
 from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryError, Progress
 from iil_studio.discovery.training_signal import fit_metrics
 from iil_studio.expert_cost import DiscriminatorConfig, ExpertCost, PolicyBuffer, build_cost_dataset
+from iil_studio.provenance import code_provenance
 from iil_studio.rollouts import Rollout, RolloutRecorder
 from iil_studio.symbolic.edits import format_diff
 from iil_studio.symbolic.errors import RewardError
@@ -69,7 +70,7 @@ from iil_studio.symbolic.files import validate_reward
 from iil_studio.symbolic.text import to_infix
 from iil_studio.symbolic.tree import InputSpace, Reward, as_tree, format_path
 from iil_studio.tasks import get_task, make_env
-from iil_studio.training.session import Session, code_provenance
+from iil_studio.training.session import Session
 
 __all__ = [
     "Checkpoint",

@@ -3,7 +3,7 @@
 A session is a folder ``sessions/NAME/``::
 
     session.json            what ran: the training config, when, the code it ran on
-                            (:func:`code_provenance`), the Rerun recording id
+                            (:func:`~iil_studio.provenance.code_provenance`), the Rerun recording id
     rewards/v0001.reward.json   every reward version (reward files, with provenance metadata)
     metrics.jsonl           one JSON object per epoch (step, returns, R, RMSE, ...)
     metrics-discarded.jsonl rows of epochs that a crash lost before they reached a checkpoint
@@ -36,30 +36,26 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
-import functools
 import json
 import math
 import os
-import platform
 import re
 import shutil
-import subprocess
 import uuid
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
-from importlib import metadata
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-import iil_studio
+from iil_studio.provenance import code_provenance
 from iil_studio.symbolic.edits import utc_now
 from iil_studio.symbolic.errors import RewardError
 from iil_studio.symbolic.files import RewardFile, atomic_write, load_reward, read_npz, save_reward
 from iil_studio.symbolic.tree import InputSpace, Reward
 
-__all__ = ["DEFAULT_ROOT", "SESSION_FORMAT", "RewardVersion", "Session", "SessionError", "code_provenance"]
+__all__ = ["DEFAULT_ROOT", "SESSION_FORMAT", "RewardVersion", "Session", "SessionError"]
 
 #: ``"format"`` of ``session.json``.
 SESSION_FORMAT = "iil-studio/session"
@@ -72,51 +68,6 @@ _VERSION_FILE = re.compile(r"^v(\d{4,})\.reward\.json$")
 
 class SessionError(RewardError):
     """A session folder that cannot be created, opened or written."""
-
-
-#: The distributions whose versions decide what a run learns, recorded with every session.
-_RECORDED_DISTRIBUTIONS = ("torch", "stable-baselines3", "sb3-contrib", "gymnasium", "mujoco", "numpy", "numba")
-
-
-def _git_commit(root: Path) -> dict[str, Any]:
-    """``commit`` and ``modified`` (tracked files differ from it) of the git checkout whose
-    top level is ``root``; both ``None`` when ``root`` is not one (an installed wheel, a
-    package folder inside someone else's repository) or git cannot be run."""
-    try:
-        out = subprocess.run(["git", "-C", str(root), "rev-parse", "--show-toplevel", "HEAD"],
-                             capture_output=True, text=True, timeout=10, check=True).stdout.splitlines()
-        if len(out) != 2 or Path(out[0]).resolve() != root.resolve():
-            return {"commit": None, "modified": None}
-        status = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
-                                capture_output=True, text=True, timeout=10, check=True).stdout
-    except (OSError, subprocess.SubprocessError):
-        return {"commit": None, "modified": None}
-    return {"commit": out[1], "modified": bool(status.strip())}
-
-
-@functools.lru_cache(maxsize=1)
-def _provenance() -> tuple[tuple[str, Any], ...]:
-    info: dict[str, Any] = {"iil_studio": iil_studio.__version__, "python": platform.python_version()}
-    for dist in _RECORDED_DISTRIBUTIONS:
-        try:
-            info[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            info[dist] = None
-    info.update(_git_commit(Path(iil_studio.__file__).resolve().parent.parent))
-    return tuple(info.items())
-
-
-def code_provenance() -> dict[str, Any]:
-    """The code this process runs: iIL Studio's version, the git ``commit`` of its checkout
-    and whether tracked files were ``modified`` from it (both ``None`` outside a checkout of
-    its own), Python's version and those of the libraries that decide what a run learns.
-
-    Read once per process, at the first call: the code a process runs is the code it
-    imported, whatever happens to the checkout afterwards. Two runs of one seed differ
-    across these (a run is not reproduced from its seed alone), so every session stores
-    them; a resume on other code says so in its ``resume`` event.
-    """
-    return dict(_provenance())
 
 
 @dataclass(frozen=True)
