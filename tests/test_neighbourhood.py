@@ -8,9 +8,17 @@ import pytest
 
 from iil_studio.discovery import CostDataset, DiscoveryConfig
 from iil_studio.discovery.library import TokenLibrary
-from iil_studio.discovery.neighbourhood import NeighbourhoodSearch, enumerate_trees, neighbours, valid
+from iil_studio.discovery.neighbourhood import (
+    CHUNK,
+    NeighbourhoodSearch,
+    _function_pool,
+    condition_trees,
+    enumerate_trees,
+    neighbours,
+    valid,
+)
 from iil_studio.discovery.search import Discovery
-from iil_studio.symbolic.evaluate import evaluate_naive
+from iil_studio.symbolic.evaluate import BatchEvaluator, evaluate_naive
 from iil_studio.symbolic.text import parse
 from iil_studio.symbolic.tree import Const, InputSpace, Op, Tree, Var
 
@@ -47,6 +55,27 @@ def test_neighbours_hold_point_changes_wraps_and_hoists():
     assert "smaller_than abs s1 0.1" in got  # a subtree replaced by a partner
     assert "s0" in got  # hoist
     assert tree.prefix() not in got
+
+
+def test_the_partner_pool_keeps_the_first_tree_of_each_function():
+    # Against the whole-matrix reference it replaced (np.unique over every tree's rounded
+    # values): the same trees in the same order, over several evaluation chunks, with a
+    # column of zeros so that neg(s2) is -0.0 where s2 is 0.0, one function.
+    lib = TokenLibrary.build(4)
+    trees = sorted(enumerate_trees(lib) + condition_trees(lib), key=len)
+    assert len(trees) > 3 * CHUNK
+    X = np.random.default_rng(0).normal(size=(64, 4))
+    X[:, 2] = 0.0
+    values = BatchEvaluator(X, cache_bytes=0).evaluate(trees).values.astype(np.float64)
+    values[~np.isfinite(values)] = 0.0
+    _, first = np.unique(np.round(values, 6), axis=0, return_index=True)
+    first.sort()
+    pool, pool_values = _function_pool(trees, X)
+    assert [t.prefix() for t in pool] == [trees[i].prefix() for i in first]
+    assert pool_values.dtype == np.float32
+    np.testing.assert_array_equal(pool_values, values[first])
+    prefixes = {t.prefix() for t in pool}
+    assert "s2" in prefixes and "neg s2" not in prefixes
 
 
 def _threshold_data(n=3000, seed=0):

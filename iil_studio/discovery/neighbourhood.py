@@ -7,7 +7,8 @@ approximate the step score R ≈ 0.95 and fill the generator's memory. Random mu
 those elites rarely lands on the short answer. Two systematic steps do:
 
 * **enumeration** — every valid tree of up to :data:`ENUMERATE_LENGTH` tokens is scored
-  once at the start (about 10^4 trees, a fraction of a second);
+  once at the start (about ``n_inputs²`` trees: 8 × 10^3 for Hopper, a fraction of a second;
+  2 × 10^5 for Ant, whose start takes seconds);
 * **expansion** — each iteration, the *complete* one-step neighbourhood of a few kept
   trees is scored: every point change, every wrap in a unary operator, every wrap in a
   binary operator with a leaf or a kept small tree as the other argument, every
@@ -29,6 +30,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
+from hashlib import blake2b
 from itertools import chain
 
 import numpy as np
@@ -194,6 +196,59 @@ def neighbours(tree: Tree, lib: TokenLibrary, partners: Sequence[Tree]) -> Itera
             yield head + toks[j : tree.subtree_end(j)] + tail
 
 
+def _function_pool(trees: Sequence[Tree], X: np.ndarray) -> tuple[list[Tree], np.ndarray]:
+    """One tree per function among ``trees`` (the first of those with equal values on the
+    rows of ``X``, to 6 decimals), in their order, and their values, float32 (what the
+    evaluator computes).
+
+    Evaluated :data:`CHUNK` trees at a time and told apart by a 128-bit digest of each
+    rounded row (a collision is about as likely as 10^-29 for Ant's pool), so that memory
+    stays near the pool's own size: the short trees number ``~ n_inputs²`` (8 × 10^3 for
+    Hopper's 14 inputs, 2 × 10^5 for Ant's 113), and one (trees, rows) float64 matrix of
+    them, rounded and sorted by ``np.unique`` row by row, made Ant's start take 3.5 GB more
+    and 37 s (``benchmarks/bench_neighbourhood.py``)."""
+    evaluator = BatchEvaluator(X, cache_bytes=0)
+    seen: set[bytes] = set()
+    kept: list[Tree] = []
+    blocks: list[np.ndarray] = []
+    for s in range(0, len(trees), CHUNK):
+        chunk = trees[s : s + CHUNK]
+        v = evaluator.evaluate(list(chunk)).values
+        v[~np.isfinite(v)] = SANITISE_VALUE
+        # + 0.0 makes -0.0 into 0.0: equal values, other bytes.
+        rounded = np.round(v.astype(np.float64), 6) + 0.0
+        take = []
+        for i, row in enumerate(rounded):
+            digest = blake2b(row.tobytes(), digest_size=16).digest()
+            if digest not in seen:
+                seen.add(digest)
+                take.append(i)
+        kept.extend(chunk[i] for i in take)
+        blocks.append(v[take])
+    values = np.concatenate(blocks) if blocks else np.zeros((0, len(X)), dtype=np.float32)
+    return kept, values
+
+
+#: Pool rows converted to float64 at a time by :func:`_pool_products` (1 MB at 512 rows, so
+#: that the block stays in cache for both products).
+POOL_BLOCK = 256
+
+
+def _pool_products(pool: np.ndarray, w: np.ndarray, w_square: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, np.ndarray | None]:
+    """``pool @ w`` and ``pool² @ w_square`` in float64, in one pass over the pool block by
+    block, so that a float32 pool needs no float64 copy of itself."""
+    dots = np.empty((len(pool), w.shape[1]))
+    squares = None if w_square is None else np.empty((len(pool), w_square.shape[1]))
+    for s in range(0, len(pool), POOL_BLOCK):
+        b = pool[s : s + POOL_BLOCK].astype(np.float64)
+        dots[s : s + len(b)] = b @ w
+        if squares is not None:
+            b *= b
+            squares[s : s + len(b)] = b @ w_square
+    return dots, squares
+
+
 @dataclass
 class _Kept:
     """The best few trees of one length under one criterion."""
@@ -258,21 +313,13 @@ class NeighbourhoodSearch:
         self._first: list[Tree] = []
         self.seen.update(hash(t.tokens) for t in self._pending)
         # The enumerated trees' values on a few rows: the pool that residual partners
-        # (see :meth:`_residual_partners`) are picked from.
+        # (see :meth:`_residual_partners`) are picked from, one tree per function
+        # (is_positive(x), sqrt(is_positive(x)), ... are one), so that the partners picked
+        # are different functions.
         self._rows = np.arange(0, len(self.cost), max(1, len(self.cost) // RESIDUAL_ROWS))[:RESIDUAL_ROWS]
-        values = (BatchEvaluator(X[self._rows]).evaluate(self._pending).values.astype(np.float64)
-                  if self._pending else np.zeros((0, len(self._rows))))
-        values[~np.isfinite(values)] = SANITISE_VALUE
-        # One tree per function (is_positive(x), sqrt(is_positive(x)), ... are one), so
-        # that the partners picked are different functions.
-        _, first = np.unique(np.round(values, 6), axis=0, return_index=True)
-        first.sort()
-        self._pool = [self._pending[i] for i in first]
-        self._pool_values = values[first]
-        # |g - t|^2 = |g|^2 - 2 g.t + |t|^2: matrix-vector products instead of a pool-sized
-        # difference array per target (the squares are kept for the masked mul target).
-        self._pool_squares = self._pool_values * self._pool_values
-        self._pool_norms = self._pool_squares.sum(axis=1)
+        self._pool, self._pool_values = _function_pool(self._pending, X[self._rows])
+        ones = np.ones((len(self._rows), 1))
+        self._pool_norms = _pool_products(self._pool_values, ones, ones)[1][:, 0]
 
     def score(self, trees: Sequence[Tree]) -> np.ndarray:
         """(3, n) scores of each tree under :data:`CRITERIA`: R, R after the best affine
@@ -374,13 +421,17 @@ class NeighbourhoodSearch:
         ok = np.abs(x) > 1e-3
         targets = {"add": (c - x, None), "sub": (x - c, None), "mul": (np.where(ok, c / np.where(ok, x, 1.0), 0.0), ok)}
         ops = {t.name: t for t in self.lib.tokens if isinstance(t, Op) and t.name in targets}
-        for name, op in ops.items():
-            target, mask = targets[name]
-            if mask is None:
-                err = self._pool_norms - 2.0 * (self._pool_values @ target)
-            else:
-                m = mask.astype(np.float64)
-                err = self._pool_squares @ m - 2.0 * (self._pool_values @ (target * m))
+        if not ops:
+            return
+        # |g - t|^2 = |g|^2 - 2 g.t + |t|^2, and |t|^2 is the same for every g: products with
+        # the pool instead of a pool-sized difference array per target, all in one pass.
+        masks = {name: mask.astype(np.float64) for name in ops if (mask := targets[name][1]) is not None}
+        w = np.stack([targets[name][0] * masks[name] if name in masks else targets[name][0] for name in ops], axis=1)
+        dots, masked = _pool_products(self._pool_values, w, np.stack(list(masks.values()), axis=1) if masks else None)
+        for j, (name, op) in enumerate(ops.items()):
+            # Over the mask's rows only for mul.
+            norms = self._pool_norms if name not in masks else masked[:, list(masks).index(name)]
+            err = norms - 2.0 * dots[:, j]
             k = min(RESIDUAL_PARTNERS, err.size)
             best = np.argpartition(err, k - 1)[:k]
             for i in best[np.argsort(err[best])]:

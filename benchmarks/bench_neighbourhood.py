@@ -1,0 +1,104 @@
+"""Cost of starting the neighbourhood search on tasks of few and many inputs.
+
+    python benchmarks/bench_neighbourhood.py [--envs Hopper-v5,Ant-v5] [--json out.json]
+        [--against OLD/iil_studio/discovery/neighbourhood.py]
+
+The search scores every tree of up to three tokens and keeps one per function as the pool
+of residual partners (:mod:`iil_studio.discovery.neighbourhood`). Those trees number about
+``n_inputs²``, so the start is cheap on Hopper (14 inputs) and not on Ant (113): this is
+what every discovery and every refit pays before its first step. Per task, on
+``NEIGHBOURHOOD_SAMPLES`` real (obs, act) rows of a random policy and the default flat
+library: the trees enumerated, the pool's size and bytes, the seconds to build the search,
+the peak memory it adds (each measurement in a fresh process, from ``ru_maxrss``), one
+residual-partner query (median of 5) and the first ``step`` of 2,000 trees.
+``--against`` measures another checkout's module the same way, in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from common import write_json
+
+
+def _peak_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def measure(env_id: str, module_path: str | None) -> dict:
+    """Build one search for ``env_id`` in this process and time it (run in a fresh one)."""
+    from iil_studio.discovery.library import TokenLibrary
+    from iil_studio.discovery.planted import collect_transitions
+    from iil_studio.discovery.search import NEIGHBOURHOOD_SAMPLES
+    from iil_studio.symbolic.tree import Tree, Var
+
+    if module_path:
+        spec = importlib.util.spec_from_file_location("against_neighbourhood", module_path)
+        ns_mod = importlib.util.module_from_spec(spec)
+        sys.modules[spec.name] = ns_mod  # dataclasses look their module up
+        spec.loader.exec_module(ns_mod)
+    else:
+        from iil_studio.discovery import neighbourhood as ns_mod
+    X = collect_transitions(env_id, NEIGHBOURHOOD_SAMPLES, seed=0)
+    q = X.shape[1]
+    # A cost with a threshold in it, as reward-like costs have.
+    cost = (X[:, 0] > np.median(X[:, 0])).astype(np.float64) + 0.1 * X[:, 1]
+    lib = TokenLibrary.build(q)
+    n_trees = len(ns_mod.enumerate_trees(lib)) + len(ns_mod.condition_trees(lib))
+    before = _peak_mb()
+    t = time.perf_counter()
+    ns = ns_mod.NeighbourhoodSearch(lib, X, cost)
+    build = time.perf_counter() - t
+    peak = _peak_mb()
+    pool_bytes = sum(a.nbytes for name in ("_pool_values", "_pool_squares") if (a := getattr(ns, name, None)) is not None)
+    queries = []
+    for _ in range(5):
+        t = time.perf_counter()
+        list(ns._residual_partners(Tree((Var(1),))))
+        queries.append(time.perf_counter() - t)
+    t = time.perf_counter()
+    ns.step(2000)
+    step = time.perf_counter() - t
+    return {"env": env_id, "inputs": q, "trees": n_trees, "pool": len(ns._pool), "pool_mb": pool_bytes / 2**20,
+            "build_s": build, "peak_added_mb": peak - before, "peak_mb": peak,
+            "residual_query_ms": 1000 * statistics.median(queries), "first_step_s": step}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--envs", default="Hopper-v5,Ant-v5", help="comma-separated task ids")
+    ap.add_argument("--against", type=Path, default=None, help="neighbourhood.py of another checkout, measured too")
+    ap.add_argument("--json", type=Path, default=None, help="write the figures here")
+    ap.add_argument("--one", nargs=2, metavar=("ENV", "MODULE"), help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.one:
+        print(json.dumps(measure(args.one[0], args.one[1] or None)))
+        return
+    variants = {"this checkout": ""}
+    if args.against:
+        variants["against"] = str(args.against.resolve())
+    rows = []
+    for env_id in args.envs.split(","):
+        for name, module in variants.items():
+            out = subprocess.run([sys.executable, __file__, "--one", env_id, module], capture_output=True, text=True)
+            if out.returncode != 0:
+                raise SystemExit(f"{env_id} ({name}) failed:\n{out.stderr}")
+            row = {"variant": name, **json.loads(out.stdout.strip().splitlines()[-1])}
+            rows.append(row)
+            print(f"{env_id:14s} {name:14s} inputs {row['inputs']:4d}  trees {row['trees']:7,d}  pool {row['pool']:7,d} "
+                  f"({row['pool_mb']:6.1f} MB)  build {row['build_s']:5.1f} s  peak +{row['peak_added_mb']:6.0f} MB  "
+                  f"residual query {row['residual_query_ms']:6.1f} ms  first step {row['first_step_s']:4.2f} s", flush=True)
+    write_json(args.json, {"rows": rows})
+
+
+if __name__ == "__main__":
+    main()
