@@ -426,12 +426,12 @@ class NeighbourhoodSearch:
         # |g - t|^2 = |g|^2 - 2 g.t + |t|^2, and |t|^2 is the same for every g: products with
         # the pool instead of a pool-sized difference array per target, all in one pass.
         masks = {name: mask.astype(np.float64) for name in ops if (mask := targets[name][1]) is not None}
-        w = np.stack([targets[name][0] * masks[name] if name in masks else targets[name][0] for name in ops], axis=1)
+        w = np.stack([targets[name][0] * masks.get(name, 1.0) for name in ops], axis=1)
         dots, masked = _pool_products(self._pool_values, w, np.stack(list(masks.values()), axis=1) if masks else None)
+        # |g|^2 over the mask's rows for mul, over all of them otherwise.
+        norms = {name: masked[:, k] for k, name in enumerate(masks)}
         for j, (name, op) in enumerate(ops.items()):
-            # Over the mask's rows only for mul.
-            norms = self._pool_norms if name not in masks else masked[:, list(masks).index(name)]
-            err = norms - 2.0 * dots[:, j]
+            err = norms.get(name, self._pool_norms) - 2.0 * dots[:, j]
             k = min(RESIDUAL_PARTNERS, err.size)
             best = np.argpartition(err, k - 1)[:k]
             for i in best[np.argsort(err[best])]:
