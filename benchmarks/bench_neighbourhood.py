@@ -10,7 +10,9 @@ what every discovery and every refit pays before its first step. Per task, on
 ``NEIGHBOURHOOD_SAMPLES`` real (obs, act) rows of a random policy and the default flat
 library: the trees enumerated, the pool's size and bytes, the seconds to build the search,
 the peak memory it adds (each measurement in a fresh process, from ``ru_maxrss``), one
-residual-partner query (median of 5) and the first ``step`` of 2,000 trees.
+residual-partner query (median of 5), the first ``step`` of 2,000 trees, and the seconds to
+build the next search on the same library and other samples, as each refit of a training
+run does.
 ``--against`` measures another checkout's module the same way, in the same run.
 """
 
@@ -68,8 +70,14 @@ def measure(env_id: str, module_path: str | None) -> dict:
     t = time.perf_counter()
     ns.step(2000)
     step = time.perf_counter() - t
+    # A refit's start: the same library, other samples (a module that keeps what depends
+    # on the library alone pays less here than on its first search).
+    X2 = collect_transitions(env_id, NEIGHBOURHOOD_SAMPLES, seed=1)
+    t = time.perf_counter()
+    ns_mod.NeighbourhoodSearch(lib, X2, (X2[:, 0] > np.median(X2[:, 0])).astype(np.float64) + 0.1 * X2[:, 1])
+    next_build = time.perf_counter() - t
     return {"env": env_id, "inputs": q, "trees": n_trees, "pool": len(ns._pool), "pool_mb": pool_bytes / 2**20,
-            "build_s": build, "peak_added_mb": peak - before, "peak_mb": peak,
+            "build_s": build, "next_build_s": next_build, "peak_added_mb": peak - before, "peak_mb": peak,
             "residual_query_ms": 1000 * statistics.median(queries), "first_step_s": step}
 
 
@@ -95,7 +103,7 @@ def main() -> None:
             row = {"variant": name, **json.loads(out.stdout.strip().splitlines()[-1])}
             rows.append(row)
             print(f"{env_id:14s} {name:14s} inputs {row['inputs']:4d}  trees {row['trees']:7,d}  pool {row['pool']:7,d} "
-                  f"({row['pool_mb']:6.1f} MB)  build {row['build_s']:5.1f} s  peak +{row['peak_added_mb']:6.0f} MB  "
+                  f"({row['pool_mb']:6.1f} MB)  build {row['build_s']:5.1f} s, next {row['next_build_s']:5.1f} s  peak +{row['peak_added_mb']:6.0f} MB  "
                   f"residual query {row['residual_query_ms']:6.1f} ms  first step {row['first_step_s']:4.2f} s", flush=True)
     write_json(args.json, {"rows": rows})
 

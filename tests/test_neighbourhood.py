@@ -12,9 +12,11 @@ from iil_studio.discovery.neighbourhood import (
     CHUNK,
     NeighbourhoodSearch,
     _function_pool,
+    _row_digests,
     condition_trees,
     enumerate_trees,
     neighbours,
+    start_trees,
     valid,
 )
 from iil_studio.discovery.search import Discovery
@@ -76,6 +78,35 @@ def test_the_partner_pool_keeps_the_first_tree_of_each_function():
     np.testing.assert_array_equal(pool_values, values[first])
     prefixes = {t.prefix() for t in pool}
     assert "s2" in prefixes and "neg s2" not in prefixes
+
+
+def test_row_digests_tell_rows_apart_by_value_and_order():
+    rows = np.random.default_rng(1).normal(size=(6, 512))
+    rows[1] = rows[0]
+    rows[2] = rows[0][::-1]  # the same words in another order
+    rows[3] = rows[0]
+    rows[3, 100] = np.nextafter(rows[3, 100], np.inf)  # one bit apart
+    d = [bytes(r) for r in _row_digests(rows.view(np.uint64))]
+    assert d[0] == d[1]
+    assert len({d[0], d[2], d[3], d[4], d[5]}) == 5
+
+
+def test_a_refit_on_the_same_library_starts_from_the_kept_trees():
+    lib = TokenLibrary.build(3)
+    rng = np.random.default_rng(0)
+    X1, X2 = rng.normal(size=(256, 3)), rng.normal(size=(256, 3))
+    first = NeighbourhoodSearch(lib, X1, X1[:, 0])
+    again = NeighbourhoodSearch(TokenLibrary.build(3), X2, X2[:, 1])  # an equal library, other data
+    assert start_trees(lib) is start_trees(TokenLibrary.build(3))
+    expected = sorted(enumerate_trees(lib) + condition_trees(lib), key=len)
+    assert [t.prefix() for t in start_trees(lib)] == [t.prefix() for t in expected]
+    assert first.seen == again.seen == {hash(t.tokens) for t in expected}
+    # The pool is the second search's own: built from its samples.
+    fresh_pool, _ = _function_pool(expected, X2[again._rows])
+    assert [t.prefix() for t in again._pool] == [t.prefix() for t in fresh_pool]
+    # A search's own queue does not reach into the kept tuple.
+    again.step(100)
+    assert len(start_trees(lib)) == len(expected)
 
 
 def _threshold_data(n=3000, seed=0):

@@ -30,10 +30,11 @@ from __future__ import annotations
 import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
-from hashlib import blake2b
+from functools import lru_cache
 from itertools import chain
 
 import numpy as np
+from numba import njit
 
 from iil_studio.discovery.library import TokenLibrary
 from iil_studio.discovery.training_signal import cost_scale
@@ -196,6 +197,59 @@ def neighbours(tree: Tree, lib: TokenLibrary, partners: Sequence[Tree]) -> Itera
             yield head + toks[j : tree.subtree_end(j)] + tail
 
 
+@lru_cache(maxsize=2)
+def start_trees(lib: TokenLibrary, enumerate_length: int = ENUMERATE_LENGTH) -> tuple[Tree, ...]:
+    """The trees a search scores first: :func:`enumerate_trees` and :func:`condition_trees`,
+    shortest first (0: none).
+
+    Kept for the library's next search: every refit of a training run starts a search on
+    the same library, and on Ant listing these 2 × 10^5 trees took about 2 s of a 10 s
+    refit, and their prefixes (computed once per tree) as long again."""
+    if enumerate_length <= 0:
+        return ()
+    return tuple(sorted(enumerate_trees(lib, enumerate_length) + condition_trees(lib), key=len))
+
+
+@lru_cache(maxsize=2)
+def _start_hashes(lib: TokenLibrary, enumerate_length: int) -> frozenset[int]:
+    # What a search's ``seen`` starts from: hashing 2 × 10^5 token tuples is 0.2 s.
+    return frozenset(hash(t.tokens) for t in start_trees(lib, enumerate_length))
+
+
+_MIX_1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX_2 = np.uint64(0x94D049BB133111EB)
+_KEYS = (np.uint64(0x9E3779B97F4A7C15), np.uint64(0xD1B54A32D192ED03))
+
+
+@njit(cache=True, inline="always")
+def _mix(z):
+    # The splitmix64 finaliser: every input bit moves every output bit.
+    z = (z ^ (z >> np.uint64(30))) * _MIX_1
+    z = (z ^ (z >> np.uint64(27))) * _MIX_2
+    return z ^ (z >> np.uint64(31))
+
+
+@njit(cache=True)
+def _row_digests(bits):
+    """(n, 2) 128-bit digests of the rows of ``bits``, (n, m) uint64: two sums of the mixed
+    words, each word tagged with its column under its own key, so that the sums depend on
+    the order of the words."""
+    n, m = bits.shape
+    out = np.empty((n, 2), dtype=np.uint64)
+    k1, k2 = _KEYS
+    for i in range(n):
+        h1 = np.uint64(0)
+        h2 = np.uint64(0)
+        for j in range(m):
+            w = bits[i, j]
+            c = np.uint64(j + 1)
+            h1 += _mix(w ^ (c * k1))
+            h2 += _mix(w ^ (c * k2))
+        out[i, 0] = h1
+        out[i, 1] = h2
+    return out
+
+
 def _function_pool(trees: Sequence[Tree], X: np.ndarray) -> tuple[list[Tree], np.ndarray]:
     """One tree per function among ``trees`` (the first of those with equal values on the
     rows of ``X``, to 6 decimals), in their order, and their values, float32 (what the
@@ -206,7 +260,8 @@ def _function_pool(trees: Sequence[Tree], X: np.ndarray) -> tuple[list[Tree], np
     stays near the pool's own size: the short trees number ``~ n_inputs²`` (8 × 10^3 for
     Hopper's 14 inputs, 2 × 10^5 for Ant's 113), and one (trees, rows) float64 matrix of
     them, rounded and sorted by ``np.unique`` row by row, made Ant's start take 3.5 GB more
-    and 37 s (``benchmarks/bench_neighbourhood.py``)."""
+    and 37 s (``benchmarks/bench_neighbourhood.py``). The digest is compiled: BLAKE2 over
+    each 4 kB row took 2 s of Ant's start."""
     evaluator = BatchEvaluator(X, cache_bytes=0)
     seen: set[bytes] = set()
     kept: list[Tree] = []
@@ -215,11 +270,13 @@ def _function_pool(trees: Sequence[Tree], X: np.ndarray) -> tuple[list[Tree], np
         chunk = trees[s : s + CHUNK]
         v = evaluator.evaluate(list(chunk)).values
         v[~np.isfinite(v)] = SANITISE_VALUE
-        # + 0.0 makes -0.0 into 0.0: equal values, other bytes.
-        rounded = np.round(v.astype(np.float64), 6) + 0.0
+        rounded = v.astype(np.float64)
+        np.round(rounded, 6, out=rounded)
+        rounded += 0.0  # -0.0 into 0.0: equal values, other bits
+        digests = _row_digests(rounded.view(np.uint64)).tobytes()
         take = []
-        for i, row in enumerate(rounded):
-            digest = blake2b(row.tobytes(), digest_size=16).digest()
+        for i in range(len(chunk)):
+            digest = digests[16 * i : 16 * i + 16]
             if digest not in seen:
                 seen.add(digest)
                 take.append(i)
@@ -308,10 +365,9 @@ class NeighbourhoodSearch:
         self.seen: set[int] = set()
         self.evaluations = 0
         # Shortest first: one-token and two-token answers are found in the first iteration.
-        self._pending: list[Tree] = (sorted(enumerate_trees(lib, enumerate_length) + condition_trees(lib), key=len)
-                                     if enumerate_length > 0 else [])
+        self._pending: list[Tree] = list(start_trees(lib, enumerate_length))
         self._first: list[Tree] = []
-        self.seen.update(hash(t.tokens) for t in self._pending)
+        self.seen.update(_start_hashes(lib, enumerate_length))
         # The enumerated trees' values on a few rows: the pool that residual partners
         # (see :meth:`_residual_partners`) are picked from, one tree per function
         # (is_positive(x), sqrt(is_positive(x)), ... are one), so that the partners picked
