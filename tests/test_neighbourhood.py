@@ -104,9 +104,10 @@ def test_a_refit_on_the_same_library_starts_from_the_kept_trees():
     # The pool is the second search's own: built from its samples.
     fresh_pool, _ = _function_pool(expected, X2[again._rows])
     assert [t.prefix() for t in again._pool] == [t.prefix() for t in fresh_pool]
-    # A search's own queue does not reach into the kept tuple.
+    # A search works through a queue of its own: the next one starts from every tree again.
     again.step(100)
-    assert len(start_trees(lib)) == len(expected)
+    assert len(again._pending) < len(expected)
+    assert [t.prefix() for t in NeighbourhoodSearch(lib, X1, X1[:, 2])._pending] == [t.prefix() for t in expected]
 
 
 def _threshold_data(n=3000, seed=0):
