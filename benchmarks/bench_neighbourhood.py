@@ -57,6 +57,11 @@ def _module(module_path: str | None):
     return ns_mod
 
 
+def _threshold_cost(X: np.ndarray) -> np.ndarray:
+    # A cost with a threshold in it, as reward-like costs have.
+    return (X[:, 0] > np.median(X[:, 0])).astype(np.float64) + 0.1 * X[:, 1]
+
+
 def measure(env_id: str, module_path: str | None) -> dict:
     """Build one search for ``env_id`` in this process and time it (run in a fresh one)."""
     from iil_studio.discovery.library import TokenLibrary
@@ -67,8 +72,7 @@ def measure(env_id: str, module_path: str | None) -> dict:
     ns_mod = _module(module_path)
     X = collect_transitions(env_id, NEIGHBOURHOOD_SAMPLES, seed=0)
     q = X.shape[1]
-    # A cost with a threshold in it, as reward-like costs have.
-    cost = (X[:, 0] > np.median(X[:, 0])).astype(np.float64) + 0.1 * X[:, 1]
+    cost = _threshold_cost(X)
     lib = TokenLibrary.build(q)
     n_trees = len(ns_mod.enumerate_trees(lib)) + len(ns_mod.condition_trees(lib))
     before = _peak_mb()
@@ -89,7 +93,7 @@ def measure(env_id: str, module_path: str | None) -> dict:
     # on the library alone pays less here than on its first search).
     X2 = collect_transitions(env_id, NEIGHBOURHOOD_SAMPLES, seed=1)
     t = time.perf_counter()
-    ns_mod.NeighbourhoodSearch(lib, X2, (X2[:, 0] > np.median(X2[:, 0])).astype(np.float64) + 0.1 * X2[:, 1])
+    ns_mod.NeighbourhoodSearch(lib, X2, _threshold_cost(X2))
     next_build = time.perf_counter() - t
     return {"env": env_id, "inputs": q, "trees": n_trees, "pool": len(ns._pool), "pool_mb": pool_bytes / 2**20,
             "build_s": build, "next_build_s": next_build, "peak_added_mb": peak - before, "peak_mb": peak,
@@ -105,15 +109,16 @@ def measure_refit(first: str, then: str, module_path: str | None, seconds: float
     search.NeighbourhoodSearch = _module(module_path).NeighbourhoodSearch
     a, b = load_dataset(first), load_dataset(then)
     d = search.Discovery(a, DiscoveryConfig(mode=mode, seed=0, budget_seconds=seconds))
+    def scored() -> int:  # trees the neighbourhood search of the latest start has scored
+        return d.neighbourhood.evaluations if d.neighbourhood else 0
+
     d.run(seconds)
-    out = {"first_iterations": d.iteration, "first_scored": d.neighbourhood.evaluations if d.neighbourhood else 0,
-           "first_r": d.best_r}
+    out = {"first_iterations": d.iteration, "first_scored": scored(), "first_r": d.best_r}
     it = d.iteration
     d.retarget(b, d.best)
     out["refit_start_r"] = d.best_r
     d.run(seconds)
-    out.update(refit_iterations=d.iteration - it, refit_scored=d.neighbourhood.evaluations if d.neighbourhood else 0,
-               refit_r=d.best_r)
+    out.update(refit_iterations=d.iteration - it, refit_scored=scored(), refit_r=d.best_r)
     return out
 
 
