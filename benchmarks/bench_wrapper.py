@@ -20,9 +20,13 @@ and one whose caller keeps every observation, so that each step makes a new arra
 of reusing the wrapper's row (its own ``append`` is timed too).
 
 ``--against OLD/iil_studio/agent/symbolic_reward.py`` adds the wrapper of another checkout
-(loaded from that file) as two more variants in the same rounds, so that a change to the
-wrapper is measured against the code before it in one process, where drift between runs
-cannot tell them apart.
+(loaded from that file) as two more variants in the same rounds (in either mode), so that a
+change to the wrapper is measured against the code before it in one process, where drift
+between runs cannot tell them apart. Each variant is then also compared with its
+counterpart round by round (``change``: the median over rounds of its time against the
+other's, minus 1, with quartiles and the share of rounds it was the faster): on this
+machine the quartiles of one variant's figures span tens of percent, and two medians
+taken apart moved by more than a change of 0.2 µs a step, which the paired figure shows.
 """
 
 from __future__ import annotations
@@ -85,18 +89,38 @@ def paired_rounds(envs: dict[str, gym.Env], repeats: int, seed: int, measure) ->
     return figures
 
 
+AGAINST = " (against)"
+
+
+def against_change(times: dict[str, np.ndarray]) -> dict:
+    """Each variant that has a ``name (against)`` counterpart against it, round by round:
+    ``median`` and ``quartiles`` of ``time / counterpart's time - 1`` and ``faster``, the
+    share of rounds with a ratio below 1 (see the module docstring)."""
+    out = {}
+    for name in times:
+        other = times.get(name + AGAINST)
+        if other is not None:
+            ratio = np.asarray(times[name]) / np.asarray(other) - 1.0
+            out[name] = {"median": float(np.median(ratio)),
+                         "quartiles": [float(q) for q in np.percentile(ratio, [25, 75])],
+                         "faster": float(np.mean(ratio < 0.0))}
+    return out
+
+
 def time_variants(envs: dict[str, gym.Env], steps: int, repeats: int, seed: int = 0) -> dict:
     """Rounds of one timed block per variant, in random order; see the module docstring.
 
     :return: ``steps_per_s`` (best of the rounds), ``slowdown`` (median over rounds of
-        ``time / bare time - 1``) and ``slowdown_quartiles`` (25th and 75th percentiles).
+        ``time / bare time - 1``), ``slowdown_quartiles`` (25th and 75th percentiles) and
+        ``change`` (:func:`against_change`; empty without ``--against``).
     """
     rates = paired_rounds(envs, repeats, seed, lambda env, r: steps_per_second(env, steps))
     bare = np.asarray(rates["bare"])
     ratio = {name: bare / np.asarray(r) - 1.0 for name, r in rates.items()}
     return {"steps_per_s": {k: float(max(v)) for k, v in rates.items()},
             "slowdown": {k: float(np.median(v)) for k, v in ratio.items()},
-            "slowdown_quartiles": {k: [float(q) for q in np.percentile(v, [25, 75])] for k, v in ratio.items()}}
+            "slowdown_quartiles": {k: [float(q) for q in np.percentile(v, [25, 75])] for k, v in ratio.items()},
+            "change": against_change({k: 1.0 / np.asarray(v) for k, v in rates.items()})}
 
 
 class _Clock(gym.Wrapper):
@@ -150,7 +174,16 @@ def time_after_step(envs: dict[str, gym.Env], steps: int, repeats: int, seed: in
     over rounds of the mean nanoseconds per step from the task's step returning to the
     variant's step returning (its own work, on the caches the task's step left)."""
     per_round = paired_rounds(envs, repeats, seed, lambda env, r: _ns_after_step(env, steps, seed + r))
-    return {"ns_after_task_step": {k: float(np.median(v)) for k, v in per_round.items()}}
+    return {"ns_after_task_step": {k: float(np.median(v)) for k, v in per_round.items()},
+            "change": against_change(per_round)}
+
+
+def print_change(change: dict) -> None:
+    """One line per variant compared with its ``(against)`` counterpart."""
+    for name, c in change.items():
+        print(f"  {name} against {name}{AGAINST}: {100 * c['median']:+.1f}% time per step "
+              f"[{100 * c['quartiles'][0]:+.1f}, {100 * c['quartiles'][1]:+.1f}], faster in "
+              f"{100 * c['faster']:.0f}% of rounds")
 
 
 def load_wrapper(path: Path) -> type:
@@ -188,12 +221,16 @@ def main() -> None:
                 "bonus+explanations": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
                 "bonus+explanations, kept": KeepingWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
             }
+            if against is not None:
+                envs["bonus" + AGAINST] = against(_Clock(gym.make(env_id)), tree)
+                envs["bonus+explanations" + AGAINST] = against(_Clock(gym.make(env_id)), tree, explanations=True)
             for env in envs.values():
                 steps_per_second(env, 500)
             res = time_after_step(envs, args.steps, args.repeats)
             out[env_id] = {"tree_tokens": len(tree), "steps": args.steps, "rounds": args.repeats, **res}
             print(f"{env_id} (tree of {len(tree)} tokens; ns per step after the task's step, median over "
                   f"{args.repeats} rounds): " + ", ".join(f"{k} {v:,.0f}" for k, v in res["ns_after_task_step"].items()))
+            print_change(res["change"])
             continue
         envs = {
             "bare": gym.make(env_id),
@@ -202,8 +239,8 @@ def main() -> None:
             "bonus+explanations": SymbolicRewardWrapper(gym.make(env_id), tree, explanations=True),
         }
         if against is not None:
-            envs["bonus (against)"] = against(gym.make(env_id), tree)
-            envs["bonus+explanations (against)"] = against(gym.make(env_id), tree, explanations=True)
+            envs["bonus" + AGAINST] = against(gym.make(env_id), tree)
+            envs["bonus+explanations" + AGAINST] = against(gym.make(env_id), tree, explanations=True)
         for env in envs.values():
             steps_per_second(env, 500)  # warm-up: numba cache load, MuJoCo buffers
         res = time_variants(envs, args.steps, args.repeats)
@@ -212,6 +249,7 @@ def main() -> None:
             f"{k} {res['steps_per_s'][k]:,.0f} steps/s ({100 * res['slowdown'][k]:+.1f}% "
             f"[{100 * res['slowdown_quartiles'][k][0]:+.1f}, {100 * res['slowdown_quartiles'][k][1]:+.1f}])"
             for k in envs))
+        print_change(res["change"])
     write_json(args.json, out)
 
 
