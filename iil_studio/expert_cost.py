@@ -33,6 +33,18 @@ training minibatch updates it, as imitation's ``RunningNorm`` does in training m
 Each round makes several updates (8 by default, imitation's tuned value for HalfCheetah),
 each on a minibatch of ``batch_size`` expert and ``batch_size`` agent transitions, both
 drawn uniformly with replacement.
+
+**Gradient penalty** (``DiscriminatorConfig(gradient_penalty=λ)``, off by default as in the
+paper). Trained this way, D separates the two sets almost perfectly and saturates: at the
+end of two 10^6-step sparse-Ant runs 97 % of the agent's transitions in the cost dataset
+had c < 10^-6, so the cost, and any tree fitted to it, is flat on every state the agent
+visits. With λ > 0 each update also adds ``λ · E[(‖∇ₓ logit(x̂)‖ − 1)²]`` at points x̂
+drawn uniformly on segments between the minibatch's expert and agent rows, in whitened
+inputs (Gulrajani et al. 2017's penalty, which Kostrikov et al. 2019 use on the
+discriminator of their off-policy GAIL, DAC): the logit may change by about one per
+standard deviation of the inputs, so D stays graded between the two sets instead of
+jumping from 0 to 1. ``benchmarks/bench_cost_saturation.py`` measures what it does to a
+session's cost dataset.
 """
 
 from __future__ import annotations
@@ -97,6 +109,8 @@ class DiscriminatorConfig:
     :param updates_per_round: gradient steps per :meth:`ExpertCost.train_round`.
     :param batch_size: expert transitions per minibatch, and as many agent transitions.
     :param normalize: whiten inputs with running statistics of both sets.
+    :param gradient_penalty: weight λ of the gradient penalty (see the module docstring);
+        0, the default and the paper's, for none.
     :param seed: seeds the weights and the minibatch sampling.
     """
 
@@ -106,6 +120,7 @@ class DiscriminatorConfig:
     updates_per_round: int = 8
     batch_size: int = 256
     normalize: bool = True
+    gradient_penalty: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -117,6 +132,9 @@ class DiscriminatorConfig:
             raise ExpertCostError(f"learning_rate must be positive, got {self.learning_rate}")
         if self.updates_per_round < 1 or self.batch_size < 1:
             raise ExpertCostError("updates_per_round and batch_size must be at least 1")
+        lam = self.gradient_penalty
+        if isinstance(lam, bool) or not isinstance(lam, int | float) or not (math.isfinite(lam) and lam >= 0):
+            raise ExpertCostError(f"gradient_penalty must be a finite number >= 0, got {lam!r}")
 
 
 class RunningNorm(nn.Module):
@@ -179,12 +197,14 @@ class Discriminator(nn.Module):
         layers.append(nn.Linear(width, 1))
         self.mlp = nn.Sequential(*layers)
 
+    def whiten(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
+        """The MLP's input: ``(s, a)``, whitened if the discriminator normalises."""
+        x = torch.cat([obs, act], dim=1)
+        return x if self.norm is None else self.norm(x)
+
     def forward(self, obs: torch.Tensor, act: torch.Tensor) -> torch.Tensor:
         """Logits, shape (B,); sigmoid of a logit is the probability of "expert"."""
-        x = torch.cat([obs, act], dim=1)
-        if self.norm is not None:
-            x = self.norm(x)
-        return self.mlp(x).squeeze(1)
+        return self.mlp(self.whiten(obs, act)).squeeze(1)
 
 
 def gail_reward_from_logits(logits: torch.Tensor) -> torch.Tensor:
@@ -357,8 +377,11 @@ class ExpertCost:
             act = torch.from_numpy(np.concatenate([self.expert_act[e], agent_act]))
             if disc.norm is not None:
                 disc.norm.update(torch.cat([obs, act], dim=1))
-            logits = disc(obs, act)
+            x = disc.whiten(obs, act)
+            logits = disc.mlp(x).squeeze(1)
             loss = F.binary_cross_entropy_with_logits(logits, labels)
+            if cfg.gradient_penalty > 0:
+                loss = loss + cfg.gradient_penalty * self._gradient_penalty(x[:b], x[b:])
             self.optimizer.zero_grad()
             loss.backward()
             self.optimizer.step()
@@ -367,6 +390,13 @@ class ExpertCost:
                 figures += [loss.item(), (d[:b] > 0.5).float().mean().item(), (d[b:] < 0.5).float().mean().item(),
                             d[:b].mean().item(), d[b:].mean().item()]
         return RoundStats(*(float(v) for v in figures / cfg.updates_per_round))
+
+    def _gradient_penalty(self, expert_x: torch.Tensor, agent_x: torch.Tensor) -> torch.Tensor:
+        """``E[(‖∇ logit(x̂)‖ − 1)²]`` at uniform points between paired whitened rows."""
+        u = torch.from_numpy(self._rng.random((expert_x.shape[0], 1))).to(expert_x.dtype)
+        between = (u * expert_x + (1.0 - u) * agent_x).detach().requires_grad_(True)
+        (grad,) = torch.autograd.grad(self.discriminator.mlp(between).sum(), between, create_graph=True)
+        return (grad.norm(dim=1) - 1.0).square().mean()
 
     def train(self, agent: PolicyBuffer, rounds: int) -> list[RoundStats]:
         """:meth:`train_round` ``rounds`` times."""

@@ -46,6 +46,26 @@ def test_discriminator_separates_two_gaussian_clouds():
     np.testing.assert_allclose(cost.gail_reward(*e), -np.log1p(-cost.cost(*e)), rtol=1e-6)
 
 
+def test_gradient_penalty_keeps_the_cost_graded_between_separated_sets():
+    # Far-apart clouds: the plain discriminator drives the cost on agent transitions towards
+    # 0 (it saturates); with the penalty it still separates them but stays graded.
+    medians = {}
+    for lam in (0.0, 10.0):
+        cost = ExpertCost(*_clouds(2000, 0, +3.0), DiscriminatorConfig(seed=1, gradient_penalty=lam))
+        buffer = PolicyBuffer(5, 2, capacity=5000)
+        buffer.add(*_clouds(2000, 1, -3.0))
+        cost.train(buffer, rounds=30)
+        assert _accuracy(cost, _clouds(500, 2, +3.0), _clouds(500, 3, -3.0)) > 0.99
+        medians[lam] = float(np.median(cost.cost(*_clouds(500, 3, -3.0))))
+    assert medians[10.0] > 10 * medians[0.0]
+
+
+def test_gradient_penalty_weight_is_checked():
+    for bad in (-1.0, float("nan"), float("inf"), True, "1"):
+        with pytest.raises(ExpertCostError, match="gradient_penalty"):
+            DiscriminatorConfig(gradient_penalty=bad)
+
+
 def _random_transitions(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     env = gym.make("InvertedPendulum-v5")
     env.action_space.seed(seed)

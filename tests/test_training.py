@@ -755,6 +755,15 @@ def test_baselines_train(method, tmp_path):
         assert log.of(NewRewardVersion)[0].source == "genetic_programming"
 
 
+def test_the_gradient_penalty_reaches_the_discriminator_of_a_run(tmp_path):
+    cfg = fast_config(method="gail", steps=512, refit_every=100, gradient_penalty=10.0)
+    loop = TrainingLoop(cfg, Session.create("penalised", cfg.to_dict(), tmp_path))
+    assert loop.expert_cost.config.gradient_penalty == 10.0
+    assert loop.run() == "done"
+    assert Session.open("penalised", tmp_path).config["gradient_penalty"] == 10.0
+    assert 0.0 < loop.session.metrics()[-1]["expert_cost_agent"] < 1.0
+
+
 def test_a_refit_under_the_swap_margin_keeps_the_tree_in_force(tmp_path):
     from iil_studio.discovery.hall_of_fame import reward_key
     from iil_studio.discovery.training_signal import fit_metrics
@@ -805,6 +814,9 @@ def test_config_errors_name_the_problem():
     for bad in (-0.01, 1.0, float("nan"), True, "0.1"):
         with pytest.raises(TrainingError, match="swap_margin is a gain in R in \\[0, 1\\)"):
             TrainConfig(env=PENDULUM, swap_margin=bad)
+    for bad in (-1.0, float("nan"), float("inf"), True, "10"):
+        with pytest.raises(TrainingError, match="gradient_penalty is a weight >= 0"):
+            TrainConfig(env=PENDULUM, gradient_penalty=bad)
 
 
 def test_session_folder_errors(tmp_path):
@@ -869,12 +881,13 @@ def test_train_command_creates_and_resumes(tmp_path):
     from iil_studio.cli import main
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
-            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate", "--swap-margin", "0.02"]
+            "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate", "--swap-margin", "0.02",
+            "--gradient-penalty", "2.5"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
     assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True and s.config["explanation_gate"] is True
-    assert s.config["swap_margin"] == 0.02
+    assert s.config["swap_margin"] == 0.02 and s.config["gradient_penalty"] == 2.5
     assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method
@@ -1071,6 +1084,8 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert "explanation_statistics" not in iil_r.outcome_settings() and "explanation_statistics" in iil_e.outcome_settings()
     assert "bonus_statistics" not in ppo.outcome_settings() and "bonus_statistics" in iil_r.outcome_settings()
     assert "reward_inputs" not in ppo.outcome_settings() and "reward_inputs" in iil_r.outcome_settings()
+    assert "gradient_penalty" not in ppo.outcome_settings()
+    assert "gradient_penalty" in gail.outcome_settings() and "gradient_penalty" in iil_r.outcome_settings()
     assert (TrainConfig(env=PENDULUM, method="iil-r", bonus_statistics="running").outcome_settings()
             != iil_r.outcome_settings())
     assert (TrainConfig(env=PENDULUM, method="iil-re", explanation_statistics="refit").outcome_settings()

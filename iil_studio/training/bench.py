@@ -260,6 +260,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swap-margin", type=float, default=d.swap_margin, metavar="DR",
                    help="iIL methods: a refit's tree replaces the one in force only if its fit R is higher by at "
                         f"least DR; default {d.swap_margin:g}")
+    p.add_argument("--gradient-penalty", type=float, default=d.gradient_penalty, metavar="L",
+                   help="methods with an expert cost: weight of the discriminator's gradient penalty; "
+                        f"default {d.gradient_penalty:g} (none, the paper's)")
     p.add_argument("--ppo-reference", type=float, nargs=2, metavar=("FINAL", "STEPS"),
                    help="for a one-task grid without ppo: an earlier grid's PPO mean final return and the step its "
                         "seed-mean curve reached it (its bench.json summary), to measure the reach columns against")
@@ -306,7 +309,8 @@ def run(args: argparse.Namespace) -> int:
                            explanation_statistics=args.explanation_statistics,
                            explanation_gate=args.explanation_gate,
                            bonus_statistics=args.bonus_statistics, reward_inputs=args.reward_inputs,
-                           swap_margin=args.swap_margin, checkpoint_every=CHECKPOINT_EVERY)
+                           swap_margin=args.swap_margin, gradient_penalty=args.gradient_penalty,
+                           checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"
     root.mkdir(parents=True, exist_ok=True)

@@ -61,6 +61,9 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swap-margin", type=float, default=None, metavar="DR",
                    help="a refit's tree replaces the one in force only if its fit R is higher by at least DR "
                         f"(default {d.swap_margin:g}: any improvement)")
+    p.add_argument("--gradient-penalty", type=float, default=None, metavar="L",
+                   help="methods with an expert cost: weight of the discriminator's gradient penalty "
+                        f"(default {d.gradient_penalty:g}: none, the paper's)")
     p.add_argument("--demonstrations", type=Path, default=None, metavar="NPZ",
                    help="expert demonstrations (default: the bundled ones for the task)")
     p.add_argument("--session", default=None, metavar="NAME", help="session name (new: created; existing: resumed)")
@@ -76,7 +79,8 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
     for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "refit_every", "discovery_seconds",
-                 "refit_seconds", "explanation_statistics", "bonus_statistics", "reward_inputs", "swap_margin"):
+                 "refit_seconds", "explanation_statistics", "bonus_statistics", "reward_inputs", "swap_margin",
+                 "gradient_penalty"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v

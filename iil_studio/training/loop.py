@@ -168,6 +168,10 @@ class TrainConfig:
         another shape at nearly every refit for a gain in ``R`` of a few thousandths, and
         every such swap gives each explanation slot another node to report, so an agent that
         learnt to read the slots starts over (``docs/measurements.md``).
+    :param gradient_penalty: weight of the discriminator's gradient penalty
+        (:class:`~iil_studio.expert_cost.DiscriminatorConfig`), methods with an expert cost;
+        0 (the default, the paper's) for none. Without it the discriminator saturates, so
+        that the cost is near 0 on every transition of the agent (``docs/measurements.md``).
     :param dataset_size: transitions per side of the cost dataset (at most the M expert ones).
     :param buffer_size: capacity of the policy buffer (10^6).
     :param demonstrations: a demonstrations ``.npz`` (default: the bundled one).
@@ -198,6 +202,7 @@ class TrainConfig:
     bonus_statistics: Literal["running", "refit"] = "refit"
     reward_inputs: Literal["state-action", "state"] = "state-action"
     swap_margin: float = 0.0
+    gradient_penalty: float = 0.0
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
     demonstrations: str | None = None
@@ -241,6 +246,9 @@ class TrainConfig:
         if not (isinstance(self.swap_margin, int | float) and not isinstance(self.swap_margin, bool)
                 and math.isfinite(self.swap_margin) and 0 <= self.swap_margin < 1):
             raise TrainingError(f"swap_margin is a gain in R in [0, 1), got {self.swap_margin!r}")
+        if not (isinstance(self.gradient_penalty, int | float) and not isinstance(self.gradient_penalty, bool)
+                and math.isfinite(self.gradient_penalty) and self.gradient_penalty >= 0):
+            raise TrainingError(f"gradient_penalty is a weight >= 0, got {self.gradient_penalty!r}")
         if self.reward_inputs == "state" and METHODS[self.method].tree_source == "genetic_programming":
             raise TrainingError(f"method {self.method} fits its tree with gplearn, which reads every input; "
                                 "reward_inputs='state' applies to the iIL methods only")
@@ -286,7 +294,7 @@ class TrainConfig:
             unused |= {"swap_margin"}
         if not self.uses_expert:
             unused |= {"warmup_steps", "discriminator_rounds", "refit_rounds", "dataset_size", "buffer_size",
-                       "demonstrations"}
+                       "demonstrations", "gradient_penalty"}
         return {k: v for k, v in self.to_dict().items() if k not in unused}
 
     @property
@@ -601,7 +609,8 @@ class TrainingLoop:
         if cfg.uses_expert:
             demos = cfg.expert_demonstrations()
             self.demonstrations = demos
-            self.expert_cost = ExpertCost(demos.obs, demos.act, DiscriminatorConfig(seed=cfg.seed), self.inputs)
+            disc_cfg = DiscriminatorConfig(seed=cfg.seed, gradient_penalty=cfg.gradient_penalty)
+            self.expert_cost = ExpertCost(demos.obs, demos.act, disc_cfg, self.inputs)
             self.buffer = PolicyBuffer(demos.obs.shape[1], demos.act.shape[1], cfg.buffer_size, seed=cfg.seed)
 
     # -- events and commands ---------------------------------------------------------------
