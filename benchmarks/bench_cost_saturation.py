@@ -21,6 +21,7 @@ states, ranks moving forward higher), beside that of the stored cost.
 from __future__ import annotations
 
 import argparse
+import math
 import time
 from pathlib import Path
 
@@ -30,7 +31,7 @@ from scipy.stats import spearmanr
 
 from iil_studio.expert_cost import DiscriminatorConfig, ExpertCost, PolicyBuffer
 from iil_studio.tasks import get_task
-from iil_studio.training.session import Session
+from iil_studio.training.session import Session, SessionError
 
 
 def _shares(c: np.ndarray) -> dict:
@@ -44,8 +45,11 @@ def _rho(c: np.ndarray, v: np.ndarray | None) -> float | None:
 
 def measure(folder: Path, penalties: list[float], rounds: int) -> dict:
     """The figures of one session (see the module docstring)."""
-    session = Session.open(folder.name, folder.parent)
-    stored = session.load_cost_dataset()
+    try:
+        session = Session.open(folder.name, folder.parent)
+        stored = session.load_cost_dataset()
+    except SessionError as exc:
+        raise SystemExit(f"{folder}: {exc}") from None
     if stored is None:
         raise SystemExit(f"{folder}: no cost dataset (a method with an expert cost writes one at its first discovery)")
     X, y, version = stored
@@ -83,14 +87,25 @@ def _fmt(fig: dict) -> str:
             f"median {fig['median']:.2e}{rho}")
 
 
+def _weights(text: str) -> list[float]:
+    try:
+        values = [float(p) for p in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a comma-separated list of numbers") from None
+    if not all(math.isfinite(v) and v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"{text!r}: every weight must be a finite number >= 0")
+    return values
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("sessions", nargs="+", type=Path, metavar="SESSION")
-    ap.add_argument("--penalties", default="0,1,10", help="comma-separated gradient penalty weights (0: none)")
+    ap.add_argument("--penalties", type=_weights, default=[0.0, 1.0, 10.0],
+                    help="comma-separated gradient penalty weights (0: none); default 0,1,10")
     ap.add_argument("--rounds", type=int, default=200)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    penalties = [float(p) for p in args.penalties.split(",")]
+    penalties = args.penalties
     results = []
     for folder in args.sessions:
         r = measure(folder, penalties, args.rounds)
