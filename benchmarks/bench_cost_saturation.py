@@ -105,16 +105,15 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=200)
     ap.add_argument("--json", type=Path, default=None)
     args = ap.parse_args()
-    penalties = args.penalties
     results = []
     for folder in args.sessions:
-        r = measure(folder, penalties, args.rounds)
+        r = measure(folder, args.penalties, args.rounds)
         results.append(r)
         print(f"{r['session']} (cost dataset of version {r['version']}, {r['rows_per_side']:,} rows a side)")
         print(f"  stored cost: {_fmt(r['stored'])}")
         for lam, fig in r["fresh"].items():
             print(f"  fresh D, gradient penalty {lam}, {args.rounds} rounds ({fig['seconds']:.0f} s): {_fmt(fig)}")
-    write_json(args.json, {"rounds": args.rounds, "penalties": penalties, "sessions": results})
+    write_json(args.json, {"rounds": args.rounds, "penalties": args.penalties, "sessions": results})
 
 
 if __name__ == "__main__":

@@ -178,6 +178,15 @@ def time_after_step(envs: dict[str, gym.Env], steps: int, repeats: int, seed: in
             "change": against_change(per_round)}
 
 
+def against_variants(against: type | None, make, tree) -> dict[str, gym.Env]:
+    """The ``--against`` checkout's wrapper, bonus and bonus with explanations, each on a
+    fresh ``make()``; none without ``--against``."""
+    if against is None:
+        return {}
+    return {"bonus" + AGAINST: against(make(), tree),
+            "bonus+explanations" + AGAINST: against(make(), tree, explanations=True)}
+
+
 def print_change(change: dict) -> None:
     """One line per variant compared with its ``(against)`` counterpart."""
     for name, c in change.items():
@@ -220,10 +229,8 @@ def main() -> None:
                 "bonus": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree),
                 "bonus+explanations": SymbolicRewardWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
                 "bonus+explanations, kept": KeepingWrapper(_Clock(gym.make(env_id)), tree, explanations=True),
+                **against_variants(against, lambda e=env_id: _Clock(gym.make(e)), tree),
             }
-            if against is not None:
-                envs["bonus" + AGAINST] = against(_Clock(gym.make(env_id)), tree)
-                envs["bonus+explanations" + AGAINST] = against(_Clock(gym.make(env_id)), tree, explanations=True)
             for env in envs.values():
                 steps_per_second(env, 500)
             res = time_after_step(envs, args.steps, args.repeats)
@@ -237,10 +244,8 @@ def main() -> None:
             "floor": FloorWrapper(gym.make(env_id)),
             "bonus": SymbolicRewardWrapper(gym.make(env_id), tree),
             "bonus+explanations": SymbolicRewardWrapper(gym.make(env_id), tree, explanations=True),
+            **against_variants(against, lambda e=env_id: gym.make(e), tree),
         }
-        if against is not None:
-            envs["bonus" + AGAINST] = against(gym.make(env_id), tree)
-            envs["bonus+explanations" + AGAINST] = against(gym.make(env_id), tree, explanations=True)
         for env in envs.values():
             steps_per_second(env, 500)  # warm-up: numba cache load, MuJoCo buffers
         res = time_variants(envs, args.steps, args.repeats)
