@@ -1217,3 +1217,22 @@ def test_sparse_hopper_trains_with_the_shipped_demonstrations(tmp_path):
     import re
 
     assert not re.search(r"\bs\d+\b", log.of(NewRewardVersion)[0].infix)
+
+
+def test_bench_curves_mark_ppo_final_return_and_half_its_steps():
+    from iil_studio.training.bench import PPO_REFERENCE, summarise, target_marks
+
+    # Curves that climb for 1,000 steps, then hold.
+    runs = [{"env": "T", "method": m, "seed": s, "seconds": 1.0, "disagreement": None,
+             "final_return": f, "metrics": [{"step": 100 * (i + 1), "task_return": f * min(1.0, (i + 1) / 10)} for i in range(30)]}
+            for m, f in (("ppo", 10.0), ("iil-r", 20.0)) for s in (0, 1)]
+    summary = summarise(runs)
+    final, half = target_marks(summary, "T")
+    assert final == 10.0 and half == summary["T"]["ppo"]["mean_curve_steps_to_ppo_final"] / 2
+    # An earlier grid's PPO stands in for the grid's own.
+    ref = summarise([r for r in runs if r["method"] == "iil-r"], (15.0, 800.0))
+    assert target_marks(ref, "T") == (15.0, 400.0) and PPO_REFERENCE in ref["T"]
+    # No PPO, or a PPO curve that never reached its own final return: nothing to mark.
+    assert target_marks(summarise([r for r in runs if r["method"] == "iil-r"]), "T") is None
+    assert target_marks({"T": {"ppo": {"final_mean": 1.0, "mean_curve_steps_to_ppo_final": None}}}, "T") is None
+    assert target_marks(summary, "other task") is None

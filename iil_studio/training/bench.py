@@ -41,7 +41,7 @@ import numpy as np
 
 from iil_studio.cli import positive_int, positive_seconds, seed_int
 
-__all__ = ["add_arguments", "mean_curve", "run", "steps_to_reach", "summarise"]
+__all__ = ["add_arguments", "mean_curve", "run", "steps_to_reach", "summarise", "target_marks"]
 
 
 def _curve(rows: list[dict[str, Any]], key: str = "task_return") -> tuple[np.ndarray, np.ndarray]:
@@ -197,7 +197,20 @@ def _table(summary: dict[str, dict[str, dict[str, Any]]]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _plot(runs: list[dict[str, Any]], env: str, path: Path) -> None:
+def target_marks(summary: dict[str, dict[str, dict[str, Any]]], env: str) -> tuple[float, float] | None:
+    """PPO's final return on ``env`` and half the steps its seed-mean curve took to reach it
+    (the issue's target: a method's curve above the first line left of the second), from the
+    grid's ``ppo`` runs or the ``--ppo-reference``; ``None`` where the grid has neither, or
+    PPO's curve never reached its own final return or started there (no ratio then)."""
+    of_env = summary.get(env, {})
+    ppo = of_env.get(PPO_REFERENCE) or of_env.get("ppo")
+    if ppo is None or ppo.get("mean_curve_steps_to_ppo_final") is None or ppo.get("starts_at_final"):
+        return None
+    return float(ppo["final_mean"]), float(ppo["mean_curve_steps_to_ppo_final"]) / 2.0
+
+
+def _plot(runs: list[dict[str, Any]], env: str, path: Path,
+          marks: tuple[float, float] | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -218,6 +231,10 @@ def _plot(runs: list[dict[str, Any]], env: str, path: Path) -> None:
         m, sd = ys.mean(0), ys.std(0)
         ax.plot(grid, m, label=method, color=colour.get(method))
         ax.fill_between(grid, m - sd, m + sd, alpha=0.2, color=colour.get(method))
+    if marks is not None:
+        final, half = marks
+        ax.axhline(final, color="0.4", linestyle="--", linewidth=1, label=f"PPO's final return ({final:,.1f})")
+        ax.axvline(half, color="0.4", linestyle=":", linewidth=1, label=f"half PPO's steps ({half:,.0f})")
     ax.set_xlabel("environment steps")
     ax.set_ylabel("task return")
     ax.set_title(env)
@@ -371,7 +388,7 @@ def run(args: argparse.Namespace) -> int:
     summary = summarise(runs, args.ppo_reference)
     (args.out / "table.md").write_text(_table(summary))
     for env in envs:
-        _plot(runs, env, args.out / f"curves-{env.split('/')[-1]}.png")
+        _plot(runs, env, args.out / f"curves-{env.split('/')[-1]}.png", target_marks(summary, env))
     (args.out / "bench.json").write_text(json.dumps(
         {"steps": args.steps, "envs": envs, "methods": methods, "seeds": seeds, "summary": summary,
          "seconds": time.perf_counter() - t_all, "runs": runs}, indent=1, default=float))
