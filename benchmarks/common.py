@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iil_studio.training.session import Session
+from iil_studio.training.session import Session, SessionError
 
 
 def free_port() -> int:
@@ -62,7 +62,10 @@ def report_sessions(doc: str, run_session: Callable[[Path, int], dict], line: st
 
 def open_checkpointed_session(folder: Path) -> Session:
     """The training session in ``folder``; stops with a message if it has no checkpoint."""
-    session = Session.open(folder.name, folder.parent)
+    try:
+        session = Session.open(folder.name, folder.parent)
+    except SessionError as exc:
+        raise SystemExit(f"{folder}: {exc}") from None
     if not session.has_checkpoint():
         raise SystemExit(f"{folder}: no checkpoint to read")
     return session

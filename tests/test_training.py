@@ -792,6 +792,51 @@ def test_a_refit_under_the_swap_margin_keeps_the_tree_in_force(tmp_path):
     assert {m["reward_version"] for m in session.metrics()} == {1}
 
 
+def test_rank_agreement_of_a_tree_with_the_cost():
+    from iil_studio.discovery.training_signal import rank_agreement
+
+    cost = np.array([0.1, 0.2, 0.3, 0.4, np.nan])
+    assert rank_agreement(np.array([1.0, 2.0, 3.0, 4.0, 5.0]), cost) == pytest.approx(1.0)
+    assert rank_agreement(np.array([4.0, 3.0, 2.0, np.inf, 0.0]), cost) == pytest.approx(-1.0)  # rows 0-2 only
+    assert rank_agreement(np.full(5, 2.0), cost) is None  # a constant tree orders nothing
+    assert rank_agreement(np.array([1.0, np.nan, np.nan, np.nan, 2.0]), cost) is None  # one finite pair
+
+
+def test_the_order_gate_keeps_a_tree_that_orders_the_agent_rows_as_the_cost_does(tmp_path, monkeypatch):
+    from iil_studio.discovery.hall_of_fame import reward_key
+    from iil_studio.discovery.training_signal import rank_agreement
+    from iil_studio.symbolic.evaluate import evaluate
+
+    # Every refit's tree is made to look reversed on the agent's rows, the tree in force not.
+    real = TrainingLoop._agent_order
+
+    def agent_order(self, reward):
+        real(self, reward)  # the figure itself still runs on the real data
+        return 0.5 if self.reward is not None and reward_key(reward) == reward_key(self.reward) else -0.25
+
+    monkeypatch.setattr(TrainingLoop, "_agent_order", agent_order)
+    cfg = fast_config(method="iil-r", order_gate=True)
+    session = Session.create("ordered", cfg.to_dict(), tmp_path)
+    loop = TrainingLoop(cfg, session)
+    log = Log(loop)
+    assert loop.run() == "done"
+    assert [(v.version, v.source) for v in log.of(NewRewardVersion)] == [(1, "discovery")]
+    kept = [e for e in session.events() if e["kind"] == "refit_kept"]
+    assert kept and all(e["reason"] == "agent_order" and e["found_order"] == -0.25 and e["kept_order"] == 0.5
+                        for e in kept)
+    assert any("orders the agent's rows against the cost" in e.message for e in log.of(StageChanged))
+    # Without the gate the same run swaps trees in.
+    monkeypatch.setattr(TrainingLoop, "_agent_order", real)
+    loop = TrainingLoop(fast_config(method="iil-r"), Session.create("free", cfg.to_dict(), tmp_path))
+    log = Log(loop)
+    assert loop.run() == "done" and len(log.of(NewRewardVersion)) > 1
+    # The fit figures carry the real agent order: the second half of the cost dataset.
+    X, cost, _ = loop.session.load_cost_dataset()
+    n = len(cost) // 2
+    assert loop.fit["agent_order"] == pytest.approx(rank_agreement(evaluate(loop.reward, X[n:]), cost[n:]))
+    assert "agent_order" in loop.session.reward_versions()[-1].metadata["fit"]
+
+
 def test_config_errors_name_the_problem():
     with pytest.raises(RewardErrorLike, match="unknown method"):
         TrainConfig(env=PENDULUM, method="magic")
@@ -817,6 +862,8 @@ def test_config_errors_name_the_problem():
     for bad in (-1.0, float("nan"), float("inf"), True, "10"):
         with pytest.raises(TrainingError, match="gradient_penalty is a weight >= 0"):
             TrainConfig(env=PENDULUM, gradient_penalty=bad)
+    with pytest.raises(TrainingError, match="order_gate must be true or false, got 1"):
+        TrainConfig(env=PENDULUM, order_gate=1)
 
 
 def test_session_folder_errors(tmp_path):
@@ -882,12 +929,12 @@ def test_train_command_creates_and_resumes(tmp_path):
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
             "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate", "--swap-margin", "0.02",
-            "--gradient-penalty", "2.5"]
+            "--gradient-penalty", "2.5", "--order-gate"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
     assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True and s.config["explanation_gate"] is True
-    assert s.config["swap_margin"] == 0.02 and s.config["gradient_penalty"] == 2.5
+    assert s.config["swap_margin"] == 0.02 and s.config["gradient_penalty"] == 2.5 and s.config["order_gate"] is True
     assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method
@@ -1094,6 +1141,7 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
             != iil_e.outcome_settings())
     assert "swap_margin" not in ppo.outcome_settings() and "swap_margin" in iil_r.outcome_settings()
     assert "swap_margin" not in TrainConfig(env=PENDULUM, method="ppo-gp").outcome_settings()
+    assert "order_gate" not in ppo.outcome_settings() and "order_gate" in iil_r.outcome_settings()
 
 
 def test_steps_to_reach_and_final_return():

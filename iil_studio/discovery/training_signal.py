@@ -75,3 +75,21 @@ def fit_metrics(values: np.ndarray, cost: np.ndarray) -> FitMetrics:
         disagreement=float(np.mean(np.abs(err) > DISAGREEMENT_THRESHOLD)),
         n=int(c.shape[0]),
     )
+
+
+def rank_agreement(values: np.ndarray, cost: np.ndarray) -> float | None:
+    """Spearman rank correlation of a tree's values with the cost, over the rows where both
+    are finite; ``None`` where fewer than two such rows remain or either side is constant
+    there (no order to agree with).
+
+    The training signal scores a tree on the whole balanced dataset, where most of the cost's
+    spread is the expert rows against the agent's; this, on the agent's rows alone, says
+    whether the tree orders the states the policy visits as the cost does."""
+    from scipy.stats import spearmanr
+
+    v, c = np.asarray(values, dtype=np.float64), np.asarray(cost, dtype=np.float64)
+    ok = np.isfinite(v) & np.isfinite(c)
+    v, c = v[ok], c[ok]
+    if v.size < 2 or np.ptp(v) == 0 or np.ptp(c) == 0:
+        return None
+    return float(spearmanr(v, c).statistic)

@@ -277,6 +277,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swap-margin", type=float, default=d.swap_margin, metavar="DR",
                    help="iIL methods: a refit's tree replaces the one in force only if its fit R is higher by at "
                         f"least DR; default {d.swap_margin:g}")
+    p.add_argument("--order-gate", action="store_true",
+                   help="iIL methods: a refit's tree that orders the agent's rows against the cost, and worse than "
+                        "the tree in force, is not swapped in")
     p.add_argument("--gradient-penalty", type=float, default=d.gradient_penalty, metavar="L",
                    help="methods with an expert cost: weight of the discriminator's gradient penalty; "
                         f"default {d.gradient_penalty:g} (none, the paper's)")
@@ -326,7 +329,7 @@ def run(args: argparse.Namespace) -> int:
                            explanation_statistics=args.explanation_statistics,
                            explanation_gate=args.explanation_gate,
                            bonus_statistics=args.bonus_statistics, reward_inputs=args.reward_inputs,
-                           swap_margin=args.swap_margin, gradient_penalty=args.gradient_penalty,
+                           swap_margin=args.swap_margin, order_gate=args.order_gate, gradient_penalty=args.gradient_penalty,
                            checkpoint_every=CHECKPOINT_EVERY)
                for e in envs for m in methods for s in seeds]  # validates every setting before any run
     root = args.out / "sessions"

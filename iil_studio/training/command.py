@@ -61,6 +61,9 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--swap-margin", type=float, default=None, metavar="DR",
                    help="a refit's tree replaces the one in force only if its fit R is higher by at least DR "
                         f"(default {d.swap_margin:g}: any improvement)")
+    p.add_argument("--order-gate", action="store_true",
+                   help="a refit's tree that orders the agent's rows of the cost dataset against the cost, and "
+                        "worse than the tree in force, is not swapped in")
     p.add_argument("--gradient-penalty", type=float, default=None, metavar="L",
                    help="methods with an expert cost: weight of the discriminator's gradient penalty "
                         f"(default {d.gradient_penalty:g}: none, the paper's)")
@@ -72,7 +75,8 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
 
 
 #: The settings that :func:`config_from_args` takes from flags without a value.
-_FLAGS = {"discovery_mode": "--flat", "normalize_reward": "--normalize-reward", "explanation_gate": "--explanation-gate"}
+_FLAGS = {"discovery_mode": "--flat", "normalize_reward": "--normalize-reward", "explanation_gate": "--explanation-gate",
+          "order_gate": "--order-gate"}
 
 
 def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -90,6 +94,8 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
         out["normalize_reward"] = True
     if getattr(args, "explanation_gate", False):
         out["explanation_gate"] = True
+    if getattr(args, "order_gate", False):
+        out["order_gate"] = True
     if getattr(args, "demonstrations", None) is not None:
         out["demonstrations"] = str(args.demonstrations)
     return out

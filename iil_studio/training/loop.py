@@ -58,7 +58,7 @@ from iil_studio.agent.gail_reward import GailRewardWrapper
 from iil_studio.agent.symbolic_reward import DEFAULT_BETA, SymbolicRewardWrapper
 from iil_studio.demonstrations import Demonstrations, bundled_demonstrations, load_demonstrations
 from iil_studio.discovery.search import Discovery, DiscoveryConfig, DiscoveryError, Progress
-from iil_studio.discovery.training_signal import fit_metrics
+from iil_studio.discovery.training_signal import fit_metrics, rank_agreement
 from iil_studio.expert_cost import DiscriminatorConfig, ExpertCost, PolicyBuffer, build_cost_dataset
 from iil_studio.provenance import code_provenance
 from iil_studio.rollouts import Rollout, RolloutRecorder
@@ -168,6 +168,14 @@ class TrainConfig:
         another shape at nearly every refit for a gain in ``R`` of a few thousandths, and
         every such swap gives each explanation slot another node to report, so an agent that
         learnt to read the slots starts over (``docs/measurements.md``).
+    :param order_gate: methods whose tree comes from the search: at a refit, a tree that
+        orders the cost dataset's agent rows against the cost (a negative Spearman rank
+        correlation there, ``agent_order`` in the fit figures) and worse than the tree in force
+        does is not swapped in; the tree in force stays, as under ``swap_margin``. Off by
+        default (Algorithm 2 as written). Why: the fit's ``R`` is mostly the expert rows
+        against the agent's, so a tree can fit well and still pay the agent's own states in
+        the reverse order of the cost; on the sparse HalfCheetah such trees paid a flipped
+        cheetah more than an upright one (``docs/measurements.md``).
     :param gradient_penalty: weight of the discriminator's gradient penalty
         (:class:`~iil_studio.expert_cost.DiscriminatorConfig`), methods with an expert cost;
         0 (the default, the paper's) for none. Without it the discriminator saturates, so
@@ -202,6 +210,7 @@ class TrainConfig:
     bonus_statistics: Literal["running", "refit"] = "refit"
     reward_inputs: Literal["state-action", "state"] = "state-action"
     swap_margin: float = 0.0
+    order_gate: bool = False
     gradient_penalty: float = 0.0
     dataset_size: int = 10_000
     buffer_size: int = 1_000_000
@@ -246,6 +255,8 @@ class TrainConfig:
         if not (isinstance(self.swap_margin, int | float) and not isinstance(self.swap_margin, bool)
                 and math.isfinite(self.swap_margin) and 0 <= self.swap_margin < 1):
             raise TrainingError(f"swap_margin is a gain in R in [0, 1), got {self.swap_margin!r}")
+        if not isinstance(self.order_gate, bool):
+            raise TrainingError(f"order_gate must be true or false, got {self.order_gate!r}")
         if not (isinstance(self.gradient_penalty, int | float) and not isinstance(self.gradient_penalty, bool)
                 and math.isfinite(self.gradient_penalty) and self.gradient_penalty >= 0):
             raise TrainingError(f"gradient_penalty is a weight >= 0, got {self.gradient_penalty!r}")
@@ -291,7 +302,7 @@ class TrainConfig:
         if not m.needs_tree:
             unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode", "reward_inputs"}
         if m.tree_source != "discovery":
-            unused |= {"swap_margin"}
+            unused |= {"swap_margin", "order_gate"}
         if not self.uses_expert:
             unused |= {"warmup_steps", "discriminator_rounds", "refit_rounds", "dataset_size", "buffer_size",
                        "demonstrations", "gradient_penalty"}
@@ -801,10 +812,21 @@ class TrainingLoop:
             return {}
         with np.errstate(over="ignore", invalid="ignore"):
             m = fit_metrics(evaluate(reward, self.dataset.X), self.dataset.cost)
-        figures = {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement}
+        figures = {"R": m.r, "RMSE": m.rmse, "NRMSE": m.nrmse, "disagreement": m.disagreement,
+                   "agent_order": self._agent_order(reward)}
         # A finite tree can still be huge (values near 1e300 square to inf in the RMSE): such
         # a figure is stored as null, since JSON has no infinity.
-        return {k: float(v) if math.isfinite(v) else None for k, v in figures.items()}
+        return {k: float(v) if v is not None and math.isfinite(v) else None for k, v in figures.items()}
+
+    def _agent_order(self, reward: Reward) -> float | None:
+        """The tree's rank agreement with the cost on the cost dataset's agent rows (its
+        second half: :func:`~iil_studio.expert_cost.build_cost_dataset` puts the expert's
+        first), the figure :attr:`TrainConfig.order_gate` reads."""
+        if self.dataset is None:
+            return None
+        n = len(self.dataset.cost) // 2
+        with np.errstate(all="ignore"):
+            return rank_agreement(evaluate(reward, self.dataset.X[n:]), self.dataset.cost[n:])
 
     def _latest_inputs(self) -> np.ndarray | None:
         """The last :data:`EXPLANATION_SAMPLES` agent inputs (s, a), oldest first, as
@@ -962,10 +984,15 @@ class TrainingLoop:
             # An interrupted search is not a refit: nothing is stored, the tree in force stays.
             return False
         keep = not first and cfg.swap_margin > 0 and search.best_r < in_force_r + cfg.swap_margin
+        orders: dict[str, float | None] = {}
+        if not keep and not first and cfg.order_gate:
+            found, held = self._agent_order(search.best), self._agent_order(in_force)
+            keep = found is not None and found < 0 and (held is None or found < held)
+            orders = {"found_order": found, "kept_order": held} if keep else {}
         if self.session is not None:
             self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + (0 if keep else 1))
         if keep:
-            self._keep(search, in_force, in_force_r, search.iteration - it0)
+            self._keep(search, in_force, in_force_r, search.iteration - it0, **orders)
             return False
         best = search.best
         note = ""
@@ -978,18 +1005,25 @@ class TrainingLoop:
                       search_seconds=round(search.elapsed - t0, 2), locked=self.lock_keys(), note=note, **gain)
         return True
 
-    def _keep(self, search: Discovery, kept: Reward, kept_r: float, iterations: int) -> None:
-        """A refit whose best tree does not beat the tree in force by ``swap_margin``: the
-        tree in force stays (no new version) and the search goes on from it, so the next
-        refit does not refit the generators to it first."""
+    def _keep(self, search: Discovery, kept: Reward, kept_r: float, iterations: int, **orders: float | None) -> None:
+        """A refit whose best tree does not beat the tree in force by ``swap_margin``, or
+        (with ``orders``: the two trees' ``agent_order``) that :attr:`TrainConfig.order_gate`
+        refuses: the tree in force stays (no new version) and the search goes on from it,
+        so the next refit does not refit the generators to it first."""
         found_r = search.best_r
         search.best, search.best_r = kept, kept_r
         self.fit = self._fit_figures(self.reward)
-        text = (f"refit kept version {self.version}: the search's best R {found_r:.4f} against {kept_r:.4f} "
-                f"in force, under the margin {self.config.swap_margin:g}")
+        if orders:
+            held = orders["kept_order"]
+            why = (f"it orders the agent's rows against the cost (rank agreement {orders['found_order']:+.3f}, "
+                   f"the tree in force {'none' if held is None else f'{held:+.3f}'})")
+        else:
+            why = f"under the margin {self.config.swap_margin:g}"
+        text = f"refit kept version {self.version}: the search's best R {found_r:.4f} against {kept_r:.4f} in force, {why}"
         if self.session is not None:
             self.session.append_event("refit_kept", version=self.version, step=self.step, found_r=found_r,
-                                      kept_r=kept_r, margin=self.config.swap_margin, iterations=iterations)
+                                      kept_r=kept_r, margin=self.config.swap_margin, iterations=iterations,
+                                      reason="agent_order" if orders else "margin", **orders)
         if self._recording is not None:
             self._recording.event(self.step, text)
         self._emit(StageChanged("discovery", self.step, text, 1.0))
