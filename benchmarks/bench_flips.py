@@ -48,9 +48,9 @@ def run_session(folder: Path, column_name: str, beyond: float, window: int) -> d
     session = open_checkpointed_session(folder)
     config = TrainConfig.from_dict(session.config)
     names = task_inputs(config.env)
-    if column_name not in names:
+    column = names.index(column_name)  # a given name or s_j; None if neither
+    if column is None:
         raise SystemExit(f"{folder}: task {config.env} has no input named {column_name!r}")
-    column = names.index(column_name)
     if not (session.checkpoint / "policy_buffer.npz").is_file():
         raise SystemExit(f"{folder}: its checkpoint has no policy buffer (method {config.method} keeps none)")
     with np.load(session.checkpoint / "policy_buffer.npz") as buf:
