@@ -534,6 +534,15 @@ class _Callback(BaseCallback):
         self.loop._after_rollout()
 
 
+
+def order_gate_refuses(found: float | None, held: float | None) -> bool:
+    """Whether :attr:`TrainConfig.order_gate` keeps the tree in force against a refit's tree,
+    from the two trees' ``agent_order`` (``found``: the refit's, ``held``: the one in force;
+    ``None`` where a tree orders nothing): only a tree that orders the agent's rows against
+    the cost, and worse than the tree in force does, is refused."""
+    return found is not None and found < 0 and (held is None or found < held)
+
+
 class TrainingLoop:
     """Algorithm 2 on one task with one method (see the module docstring).
 
@@ -987,7 +996,7 @@ class TrainingLoop:
         orders: dict[str, float | None] = {}
         if not keep and not first and cfg.order_gate:
             found, held = self._agent_order(search.best), self._agent_order(in_force)
-            keep = found is not None and found < 0 and (held is None or found < held)
+            keep = order_gate_refuses(found, held)
             orders = {"found_order": found, "kept_order": held} if keep else {}
         if self.session is not None:
             self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + (0 if keep else 1))
