@@ -174,8 +174,10 @@ class TrainConfig:
         does is not swapped in; the tree in force stays, as under ``swap_margin``. Off by
         default (Algorithm 2 as written). Why: the fit's ``R`` is mostly the expert rows
         against the agent's, so a tree can fit well and still pay the agent's own states in
-        the reverse order of the cost; on the sparse HalfCheetah such trees paid a flipped
-        cheetah more than an upright one (``docs/measurements.md``).
+        the reverse order of the cost (on one sparse-HalfCheetah run such trees paid a flipped
+        cheetah more than an upright one). Measured there on six runs, it never fired, and
+        the runs that stayed on their backs did so under trees that paid upright rows more
+        (``docs/measurements.md``).
     :param gradient_penalty: weight of the discriminator's gradient penalty
         (:class:`~iil_studio.expert_cost.DiscriminatorConfig`), methods with an expert cost;
         0 (the default, the paper's) for none. Without it the discriminator saturates, so
