@@ -840,6 +840,28 @@ def test_the_order_gate_keeps_a_tree_that_orders_the_agent_rows_as_the_cost_does
     assert "agent_order" in loop.session.reward_versions()[-1].metadata["fit"]
 
 
+def _seeded_run(seed: int, method: str) -> tuple[list, list]:
+    loop = TrainingLoop(fast_config(method=method, seed=seed, steps=1536, discovery_iterations=3, refit_iterations=2))
+    log = Log(loop)
+    assert loop.run() == "done"
+    trees = [(v.version, v.step, str(v.reward), v.metadata.get("iterations")) for v in log.of(NewRewardVersion)]
+    # Every figure of the run but its speed.
+    figures = [(m.step, {k: v for k, v in m.values.items() if k != "fps"}) for m in log.of(Metrics)]
+    return trees, figures
+
+
+@pytest.mark.parametrize("method", ["iil-re", "ppo-gp"])
+def test_an_iteration_budget_makes_a_seed_train_the_same_run_again(method):
+    first = _seeded_run(0, method)
+    trees, figures = first
+    assert len(trees) >= 2 and len(figures) == 6  # a first discovery, refits, and every epoch's figures
+    if method == "iil-re":  # each search ran exactly its budget
+        assert [t[3] for t in trees] == [3] + [2] * (len(trees) - 1)
+    assert _seeded_run(0, method) == first
+    # Not so because the runs never depend on the seed at all.
+    assert _seeded_run(1, method)[0] != trees
+
+
 def test_the_order_gate_refuses_only_a_tree_ordering_the_agent_rows_against_the_cost_worse():
     from iil_studio.training.loop import order_gate_refuses
 
@@ -876,6 +898,11 @@ def test_config_errors_name_the_problem():
             TrainConfig(env=PENDULUM, gradient_penalty=bad)
     with pytest.raises(TrainingError, match="order_gate must be true or false, got 1"):
         TrainConfig(env=PENDULUM, order_gate=1)
+    for bad in (0, -3, True, 2.5, "10"):
+        with pytest.raises(TrainingError, match="refit_iterations is a number of search iterations, at least 1"):
+            TrainConfig(env=PENDULUM, refit_iterations=bad)
+    with pytest.raises(TrainingError, match="discovery_iterations is a number of search iterations"):
+        TrainConfig(env=PENDULUM, discovery_iterations=0)
 
 
 def test_session_folder_errors(tmp_path):
@@ -941,12 +968,13 @@ def test_train_command_creates_and_resumes(tmp_path):
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
             "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate", "--swap-margin", "0.02",
-            "--gradient-penalty", "2.5", "--order-gate"]
+            "--gradient-penalty", "2.5", "--order-gate", "--discovery-iterations", "7", "--refit-iterations", "3"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
     assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True and s.config["explanation_gate"] is True
     assert s.config["swap_margin"] == 0.02 and s.config["gradient_penalty"] == 2.5 and s.config["order_gate"] is True
+    assert s.config["discovery_iterations"] == 7 and s.config["refit_iterations"] == 3
     assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method
@@ -1154,6 +1182,9 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert "swap_margin" not in ppo.outcome_settings() and "swap_margin" in iil_r.outcome_settings()
     assert "swap_margin" not in TrainConfig(env=PENDULUM, method="ppo-gp").outcome_settings()
     assert "order_gate" not in ppo.outcome_settings() and "order_gate" in iil_r.outcome_settings()
+    assert "refit_iterations" not in ppo.outcome_settings() and "refit_iterations" in iil_r.outcome_settings()
+    assert (TrainConfig(env=PENDULUM, method="iil-r", refit_iterations=5).outcome_settings()
+            != iil_r.outcome_settings())
 
 
 def test_steps_to_reach_and_final_return():

@@ -260,6 +260,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"first discovery budget (default {d.discovery_seconds:g})")
     p.add_argument("--refit-seconds", type=positive_seconds, default=d.refit_seconds, metavar="S",
                    help=f"refit discovery budget (default {d.refit_seconds:g})")
+    p.add_argument("--discovery-iterations", type=positive_int, default=None, metavar="N",
+                   help="first discovery run for N iterations instead of --discovery-seconds (a seed's run is then "
+                        "the same however busy the machine is)")
+    p.add_argument("--refit-iterations", type=positive_int, default=None, metavar="N",
+                   help="each refit's discovery run for N iterations instead of --refit-seconds")
     p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical (methods with a tree)")
     p.add_argument("--normalize-reward", action="store_true",
                    help="every method: the task reward divided by the running std of its returns")
@@ -324,6 +329,7 @@ def run(args: argparse.Namespace) -> int:
         _check_reference(args.ppo_reference, envs, methods)
     configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
+                           discovery_iterations=args.discovery_iterations, refit_iterations=args.refit_iterations,
                            discovery_mode="flat" if args.flat else "hierarchical",
                            normalize_reward=args.normalize_reward, snapshot_every=0,
                            explanation_statistics=args.explanation_statistics,

@@ -43,6 +43,11 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
                    help=f"budget of the first discovery (default {d.discovery_seconds:g})")
     p.add_argument("--refit-seconds", type=positive_seconds, default=None, metavar="S",
                    help=f"budget of each refit's discovery (default {d.refit_seconds:g})")
+    p.add_argument("--discovery-iterations", type=positive_int, default=None, metavar="N",
+                   help="run the first discovery for N iterations instead of --discovery-seconds, so that the same "
+                        "seed finds the same trees however busy the machine is")
+    p.add_argument("--refit-iterations", type=positive_int, default=None, metavar="N",
+                   help="run each refit's discovery for N iterations instead of --refit-seconds")
     p.add_argument("--flat", action="store_true", help="flat discovery instead of hierarchical")
     p.add_argument("--normalize-reward", action="store_true",
                    help="divide the task reward by the running std of its returns before the bonus is added")
@@ -83,7 +88,7 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
     for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "refit_every", "discovery_seconds",
-                 "refit_seconds", "explanation_statistics", "bonus_statistics", "reward_inputs", "swap_margin",
+                 "refit_seconds", "discovery_iterations", "refit_iterations", "explanation_statistics", "bonus_statistics", "reward_inputs", "swap_margin",
                  "gradient_penalty"):
         v = getattr(args, name, None)
         if v is not None:

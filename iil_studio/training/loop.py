@@ -131,6 +131,14 @@ class TrainConfig:
     :param refit_rounds: discriminator rounds at each refit (and, for ``gail``, per epoch).
     :param discovery_seconds: wall-clock budget of the first discovery.
     :param refit_seconds: budget of each fine-tuning discovery.
+    :param discovery_iterations: iterations of the first discovery (generations for
+        ``ppo-gp``); ``None`` (the default) for none, so that ``discovery_seconds`` alone
+        ends it. Given, the search runs exactly this many (unless it fits the cost exactly
+        or is stopped) and ``discovery_seconds`` does not bound it: a run's trees then depend
+        on its seed and settings only, not on how busy the machine was, so that the same
+        seed trains the same run again (``docs/measurements.md``).
+    :param refit_iterations: the same for each refit's discovery, in place of
+        ``refit_seconds``.
     :param discovery_mode: ``"hierarchical"`` (Algorithm 1) or ``"flat"``.
     :param explanation_statistics: how the explanation entries of the observation are
         whitened (methods with explanations): ``"running"`` keeps ``VecNormalize``'s running
@@ -206,6 +214,8 @@ class TrainConfig:
     refit_rounds: int = 50
     discovery_seconds: float = 30.0
     refit_seconds: float = 10.0
+    discovery_iterations: int | None = None
+    refit_iterations: int | None = None
     discovery_mode: Literal["hierarchical", "flat"] = "hierarchical"
     explanation_statistics: Literal["running", "refit"] = "running"
     explanation_gate: bool = False
@@ -238,6 +248,10 @@ class TrainConfig:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
                 raise TrainingError(f"{name} must be a non-negative number, got {v!r}")
+        for name in ("discovery_iterations", "refit_iterations"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or v < 1):
+                raise TrainingError(f"{name} is a number of search iterations, at least 1 (or none), got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
             raise TrainingError(f"seed must be a whole number from 0 to {2**32 - 1}, got {self.seed!r}")
         if METHODS[self.method].tree_source is not None and not (self.discovery_seconds > 0 and self.refit_seconds > 0):
@@ -302,7 +316,8 @@ class TrainConfig:
         if not m.explanations:
             unused |= {"explanation_statistics", "explanation_gate"}
         if not m.needs_tree:
-            unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_mode", "reward_inputs"}
+            unused |= {"refit_every", "discovery_seconds", "refit_seconds", "discovery_iterations", "refit_iterations",
+                       "discovery_mode", "reward_inputs"}
         if m.tree_source != "discovery":
             unused |= {"swap_margin", "order_gate"}
         if not self.uses_expert:
@@ -955,12 +970,15 @@ class TrainingLoop:
             return False
         n = min(cfg.dataset_size, self.expert_cost.expert_obs.shape[0], len(self.buffer))
         self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=cfg.seed + self.version)
-        budget = cfg.discovery_seconds if first else cfg.refit_seconds
+        # An iteration budget replaces the seconds (see TrainConfig.discovery_iterations).
+        iterations = cfg.discovery_iterations if first else cfg.refit_iterations
+        budget = math.inf if iterations is not None else cfg.discovery_seconds if first else cfg.refit_seconds
         if self.method.tree_source == "genetic_programming":
             self._set_stage("discovery", "genetic programming (gplearn)", 0.0)
             from iil_studio.discovery.genetic_programming import fit_genetic_program
 
-            result = fit_genetic_program(self.dataset, budget, seed=cfg.seed + self.version)
+            result = fit_genetic_program(self.dataset, budget, seed=cfg.seed + self.version,
+                                         max_generations=iterations)
             if self.session is not None:
                 self.session.save_cost_dataset(self.dataset.X, self.dataset.cost, self.version + 1)
             self._install(result.tree, "genetic_programming")
@@ -971,12 +989,6 @@ class TrainingLoop:
         n_inputs = self.buffer.obs_dim if cfg.reward_inputs == "state" else None
         dcfg = DiscoveryConfig(mode=cfg.discovery_mode, budget_seconds=budget, seed=cfg.seed + self.version,
                                n_inputs=n_inputs)
-
-        def progress(p: Progress) -> bool:
-            self._emit(StageChanged("discovery", self.step, f"iteration {p.iteration}, best R {p.best_r:.4f}",
-                                    min(1.0, p.elapsed / budget) if budget > 0 else None))
-            return not self._poll_stop()
-
         search = self.discovery
         if search is None:
             search = Discovery(self.dataset, dcfg, warm_start=self.reward)
@@ -988,9 +1000,16 @@ class TrainingLoop:
                 search = Discovery(self.dataset, dcfg, warm_start=self.reward)
         self.discovery = search
         it0, t0 = search.iteration, search.elapsed
+
+        def progress(p: Progress) -> bool:
+            done = (p.iteration - it0) / iterations if iterations is not None else (p.elapsed - t0) / budget
+            self._emit(StageChanged("discovery", self.step, f"iteration {p.iteration}, best R {p.best_r:.4f}",
+                                    min(1.0, done)))
+            return not self._poll_stop()
+
         # The search starts from the tree in force, scored on the new data.
         in_force, in_force_r = search.best, search.best_r
-        search.run(budget, None, progress)
+        search.run(budget, iterations, progress)
         if self._stop:
             # An interrupted search is not a refit: nothing is stored, the tree in force stays.
             return False
