@@ -847,16 +847,20 @@ def _seeded_run(seed: int, method: str) -> tuple[list, list]:
     trees = [(v.version, v.step, str(v.reward), v.metadata.get("iterations")) for v in log.of(NewRewardVersion)]
     # Every figure of the run but its speed.
     figures = [(m.step, {k: v for k, v in m.values.items() if k != "fps"}) for m in log.of(Metrics)]
-    return trees, figures
+    # What the Studio's progress bar shows while each search runs.
+    progress = [(e.step, e.progress) for e in log.of(StageChanged) if e.stage == "discovery" and "iteration" in e.message]
+    return trees, figures, progress
 
 
 @pytest.mark.parametrize("method", ["iil-re", "ppo-gp"])
 def test_an_iteration_budget_makes_a_seed_train_the_same_run_again(method):
     first = _seeded_run(0, method)
-    trees, figures = first
+    trees, figures, progress = first
     assert len(trees) >= 2 and len(figures) == 6  # a first discovery, refits, and every epoch's figures
-    if method == "iil-re":  # each search ran exactly its budget
+    if method == "iil-re":  # each search ran exactly its budget, and its progress counts its own iterations
         assert [t[3] for t in trees] == [3] + [2] * (len(trees) - 1)
+        assert [p for step, p in progress if step == 0] == pytest.approx([1 / 3, 2 / 3, 1.0])
+        assert [p for step, p in progress if step == trees[1][1]] == pytest.approx([0.5, 1.0])
     assert _seeded_run(0, method) == first
     # Not so because the runs never depend on the seed at all.
     assert _seeded_run(1, method)[0] != trees
