@@ -840,7 +840,7 @@ def test_the_order_gate_keeps_a_tree_that_orders_the_agent_rows_as_the_cost_does
     assert "agent_order" in loop.session.reward_versions()[-1].metadata["fit"]
 
 
-def _seeded_run(seed: int, method: str) -> tuple[list, list]:
+def _seeded_run(seed: int, method: str) -> tuple[list, list, list]:
     loop = TrainingLoop(fast_config(method=method, seed=seed, steps=1536, discovery_iterations=3, refit_iterations=2))
     log = Log(loop)
     assert loop.run() == "done"

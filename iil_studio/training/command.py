@@ -88,8 +88,8 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
     for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "refit_every", "discovery_seconds",
-                 "refit_seconds", "discovery_iterations", "refit_iterations", "explanation_statistics", "bonus_statistics", "reward_inputs", "swap_margin",
-                 "gradient_penalty"):
+                 "refit_seconds", "discovery_iterations", "refit_iterations", "explanation_statistics",
+                 "bonus_statistics", "reward_inputs", "swap_margin", "gradient_penalty"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v

@@ -136,7 +136,8 @@ class TrainConfig:
         ends it. Given, the search runs exactly this many (unless it fits the cost exactly
         or is stopped) and ``discovery_seconds`` does not bound it: a run's trees then depend
         on its seed and settings only, not on how busy the machine was, so that the same
-        seed trains the same run again (``docs/measurements.md``).
+        seed trains the same run again on the same machine and thread count
+        (``docs/measurements.md``).
     :param refit_iterations: the same for each refit's discovery, in place of
         ``refit_seconds``.
     :param discovery_mode: ``"hierarchical"`` (Algorithm 1) or ``"flat"``.
