@@ -552,7 +552,6 @@ class _Callback(BaseCallback):
         self.loop._after_rollout()
 
 
-
 def order_gate_refuses(found: float | None, held: float | None) -> bool:
     """Whether :attr:`TrainConfig.order_gate` keeps the tree in force against a refit's tree,
     from the two trees' ``agent_order`` (``found``: the refit's, ``held``: the one in force;
@@ -973,7 +972,8 @@ class TrainingLoop:
         self.dataset = build_cost_dataset(self.expert_cost, self.buffer, n, seed=cfg.seed + self.version)
         # An iteration budget replaces the seconds (see TrainConfig.discovery_iterations).
         iterations = cfg.discovery_iterations if first else cfg.refit_iterations
-        budget = math.inf if iterations is not None else cfg.discovery_seconds if first else cfg.refit_seconds
+        seconds = cfg.discovery_seconds if first else cfg.refit_seconds
+        budget = seconds if iterations is None else math.inf
         if self.method.tree_source == "genetic_programming":
             self._set_stage("discovery", "genetic programming (gplearn)", 0.0)
             from iil_studio.discovery.genetic_programming import fit_genetic_program
