@@ -866,6 +866,38 @@ def test_an_iteration_budget_makes_a_seed_train_the_same_run_again(method):
     assert _seeded_run(1, method)[0] != trees
 
 
+def test_a_beta_schedule_weighs_the_bonus_by_step_and_a_resumed_run_goes_on_with_it(tmp_path):
+    # beta 1.0 to step 256, then linearly to 0 at 768: each epoch's row names the weight that paid it.
+    cfg = fast_config(method="iil-r", beta=1.0, beta_final=0.0, beta_decay=(256, 768), refit_every=100)
+    assert [cfg.beta_at(s) for s in (0, 256, 512, 768, 2048)] == [1.0, 1.0, 0.5, 0.0, 0.0]
+    # A tree that pays every state something (a short search may find one that pays nothing).
+    tree = parse("abs(pole_angle) + 0.25", task_inputs(PENDULUM))
+    loop = TrainingLoop(cfg, Session.create("whole", cfg.to_dict(), tmp_path))
+    send_at(loop, 256, lambda: SwapReward(tree))
+    assert loop.run() == "done"
+    rows = loop.session.metrics()
+    assert [(r["step"], r["beta"]) for r in rows] == [(256, 1.0), (512, 1.0), (768, 0.5), (1024, 0.0)]
+    assert loop.reward_wrappers[0].beta == 0.0
+    # The last rollout was paid by the task alone: InvertedPendulum's 1 a step (0 for the step
+    # that ends an episode), no bonus.
+    assert set(np.unique(loop.model.rollout_buffer.rewards)) <= {0.0, 1.0}
+    # Stopped at 512 and resumed, the run carries on with the weight of its step.
+    part = TrainingLoop(TrainConfig.from_dict({**cfg.to_dict(), "steps": 512}),
+                        Session.create("part", {**cfg.to_dict(), "steps": 512}, tmp_path))
+    send_at(part, 256, lambda: SwapReward(tree))
+    assert part.run() == "done"
+    assert not set(np.unique(part.model.rollout_buffer.rewards)) <= {0.0, 1.0}  # beta 1.0 paid a bonus here
+    resumed = TrainingLoop.resume(Session.open(part.session.folder), steps=1024)
+    assert resumed.reward_wrappers[0].beta == 1.0  # as the checkpoint left it, until the run goes on
+    assert resumed.run() == "done"
+    assert [(r["step"], r["beta"]) for r in resumed.session.metrics()] == [(s, b) for s, b in
+                                                                          ((r["step"], r["beta"]) for r in rows)]
+    assert resumed.reward_wrappers[0].beta == 0.0
+    # PPO has no bonus: the schedule is not among the settings that can change its run.
+    assert "beta_final" not in fast_config(method="ppo", beta_final=0.0, beta_decay=(0, 1)).outcome_settings()
+    assert "beta_decay" in cfg.outcome_settings() and TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
+
+
 def test_the_order_gate_refuses_only_a_tree_ordering_the_agent_rows_against_the_cost_worse():
     from iil_studio.training.loop import order_gate_refuses
 
@@ -907,6 +939,16 @@ def test_config_errors_name_the_problem():
             TrainConfig(env=PENDULUM, refit_iterations=bad)
     with pytest.raises(TrainingError, match="discovery_iterations is a number of search iterations"):
         TrainConfig(env=PENDULUM, discovery_iterations=0)
+    with pytest.raises(TrainingError, match="beta_final and beta_decay go together"):
+        TrainConfig(env=PENDULUM, beta_final=0.3)
+    with pytest.raises(TrainingError, match="beta_final and beta_decay go together"):
+        TrainConfig(env=PENDULUM, beta_decay=(0, 10))
+    for bad in (-0.1, float("nan"), True, "0.3"):
+        with pytest.raises(TrainingError, match="beta_final must be a non-negative number"):
+            TrainConfig(env=PENDULUM, beta_final=bad, beta_decay=(0, 10))
+    for bad in ((10, 10), (-1, 5), (0, 2.5), (0, True), (1, 2, 3), "0:10"):
+        with pytest.raises(TrainingError, match="beta_decay is \\(start, end\\) in steps with 0 <= start < end"):
+            TrainConfig(env=PENDULUM, beta_final=0.3, beta_decay=bad)
 
 
 def test_session_folder_errors(tmp_path):
@@ -972,17 +1014,23 @@ def test_train_command_creates_and_resumes(tmp_path):
 
     args = ["train", "--env", PENDULUM, "--method", "ppo", "--steps", "512", "--session", "cli",
             "--sessions-dir", str(tmp_path), "--quiet", "--beta", "0.5", "--normalize-reward", "--explanation-gate", "--swap-margin", "0.02",
-            "--gradient-penalty", "2.5", "--order-gate", "--discovery-iterations", "7", "--refit-iterations", "3"]
+            "--gradient-penalty", "2.5", "--order-gate", "--discovery-iterations", "7", "--refit-iterations", "3",
+            "--beta-final", "0.1", "--beta-decay", "1e5", "2e5"]
     assert main(args) == 0
     s = Session.open("cli", tmp_path)
     assert s.data["status"] == "done" and s.has_checkpoint()
     assert s.config["beta"] == 0.5 and s.config["normalize_reward"] is True and s.config["explanation_gate"] is True
     assert s.config["swap_margin"] == 0.02 and s.config["gradient_penalty"] == 2.5 and s.config["order_gate"] is True
     assert s.config["discovery_iterations"] == 7 and s.config["refit_iterations"] == 3
+    assert s.config["beta_final"] == 0.1 and s.config["beta_decay"] == [100_000, 200_000]
     assert main(["train", "--session", "nan", "--sessions-dir", str(tmp_path), "--beta", "nan", "--quiet"]) == 2
     assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
                  "--method", "iil-r"]) == 2  # would change the method
-    assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "3072", "--quiet"]) == 0
+    assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "4096", "--quiet",
+                 "--beta-decay", "0", "2e5"]) == 2  # would change the schedule
+    # Giving the stored schedule again is a resume, not a change.
+    assert main(["train", "--session", "cli", "--sessions-dir", str(tmp_path), "--steps", "3072", "--quiet",
+                 "--beta-decay", "1e5", "2e5", "--beta-final", "0.1"]) == 0
     assert Session.open("cli", tmp_path).metrics()[-1]["step"] >= 3072
 
 
@@ -1189,6 +1237,9 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert "refit_iterations" not in ppo.outcome_settings() and "refit_iterations" in iil_r.outcome_settings()
     assert (TrainConfig(env=PENDULUM, method="iil-r", refit_iterations=5).outcome_settings()
             != iil_r.outcome_settings())
+    scheduled = {"beta_final": 0.1, "beta_decay": (10, 20)}
+    assert TrainConfig(env=PENDULUM, method="iil-r", **scheduled).outcome_settings() != iil_r.outcome_settings()
+    assert TrainConfig(env=PENDULUM, method="ppo", **scheduled).outcome_settings() == ppo.outcome_settings()
 
 
 def test_steps_to_reach_and_final_return():

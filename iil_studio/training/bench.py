@@ -246,6 +246,7 @@ def _plot(runs: list[dict[str, Any]], env: str, path: Path,
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """Arguments of ``iil-studio bench``; the defaults are :class:`TrainConfig`'s."""
+    from iil_studio.training.command import add_beta_schedule_options
     from iil_studio.training.loop import TrainConfig
 
     d = TrainConfig()
@@ -254,6 +255,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seeds", default="0,1,2", help="comma-separated seeds")
     p.add_argument("--steps", type=positive_int, default=d.steps, metavar="N", help=f"steps per run (default {d.steps:,})")
     p.add_argument("--beta", type=float, default=d.beta, metavar="B", help=f"weight of the symbolic bonus (default {d.beta:g})")
+    add_beta_schedule_options(p)
     p.add_argument("--refit-every", type=positive_int, default=d.refit_every, metavar="H",
                    help=f"epochs between refits (default {d.refit_every})")
     p.add_argument("--discovery-seconds", type=positive_seconds, default=d.discovery_seconds, metavar="S",
@@ -327,7 +329,10 @@ def run(args: argparse.Namespace) -> int:
     seeds = _grid_list("--seeds", args.seeds, seed_int)
     if args.ppo_reference is not None:
         _check_reference(args.ppo_reference, envs, methods)
-    configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, refit_every=args.refit_every,
+    schedule = {"beta_final": args.beta_final,
+                "beta_decay": None if args.beta_decay is None else tuple(args.beta_decay)}
+    configs = [TrainConfig(env=e, method=m, seed=s, steps=args.steps, beta=args.beta, **schedule,
+                           refit_every=args.refit_every,
                            discovery_seconds=args.discovery_seconds, refit_seconds=args.refit_seconds,
                            discovery_iterations=args.discovery_iterations, refit_iterations=args.refit_iterations,
                            discovery_mode="flat" if args.flat else "hierarchical",

@@ -16,9 +16,17 @@ from pathlib import Path
 from typing import Any
 
 from iil_studio.agent.algorithms import ALGORITHMS, METHODS
-from iil_studio.cli import positive_int, positive_seconds, seed_int
+from iil_studio.cli import count_int, positive_int, positive_seconds, seed_int
 
 __all__ = ["add_arguments", "run"]
+
+
+def add_beta_schedule_options(p: argparse.ArgumentParser) -> None:
+    """``--beta-final`` and ``--beta-decay`` (train, serve and bench)."""
+    p.add_argument("--beta-final", type=float, default=None, metavar="B",
+                   help="with --beta-decay: the bonus weight goes linearly from --beta to B between two steps")
+    p.add_argument("--beta-decay", type=count_int, nargs=2, default=None, metavar=("START", "END"),
+                   help="the steps --beta-final's decay starts and ends at (before START --beta, after END B)")
 
 
 def add_train_options(p: argparse.ArgumentParser) -> None:
@@ -37,6 +45,7 @@ def add_train_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--n-envs", type=positive_int, default=None, metavar="K", help="environments stepped together (default 1)")
     p.add_argument("--beta", type=float, default=None, metavar="B",
                    help=f"weight of the symbolic bonus (default {d.beta:g})")
+    add_beta_schedule_options(p)
     p.add_argument("--refit-every", type=positive_int, default=None, metavar="H",
                    help=f"epochs between refits of the expert cost and the tree (default {d.refit_every})")
     p.add_argument("--discovery-seconds", type=positive_seconds, default=None, metavar="S",
@@ -93,6 +102,10 @@ def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v
+    if getattr(args, "beta_final", None) is not None:
+        out["beta_final"] = args.beta_final
+    if getattr(args, "beta_decay", None) is not None:
+        out["beta_decay"] = tuple(args.beta_decay)
     if getattr(args, "flat", False):
         out["discovery_mode"] = "flat"
     if getattr(args, "normalize_reward", False):

@@ -119,6 +119,14 @@ class TrainConfig:
     :param algo: ``"ppo"``, ``"a2c"`` or ``"trpo"``.
     :param n_envs: environments stepped together (``DummyVecEnv``).
     :param beta: weight of the symbolic bonus (0.3).
+    :param beta_final: with ``beta_decay``, the weight the bonus ends at: ``beta`` up to step
+        ``beta_decay[0]``, then linearly to ``beta_final`` at ``beta_decay[1]`` and that on,
+        set in the environments at each epoch's start. ``None`` (the default, the paper's)
+        keeps ``beta`` throughout. Why: a larger weight speeds the first 10^5 steps on the
+        sparse HalfCheetah and then lets trees paying a posture outbid forward progress
+        (``docs/measurements.md``), so a schedule can weigh the bonus early and the task later.
+    :param beta_decay: ``(start, end)`` steps of that decay, ``0 <= start < end``; given
+        together with ``beta_final``.
     :param normalize_reward: divide the task reward by a running estimate of the standard
         deviation of its discounted returns (Gymnasium's ``NormalizeReward``, under every
         method's reward wrapper) before ``beta * b`` or ``c`` is added. Off by default, as
@@ -207,6 +215,8 @@ class TrainConfig:
     algo: Literal["ppo", "a2c", "trpo"] = "ppo"
     n_envs: int = 1
     beta: float = DEFAULT_BETA
+    beta_final: float | None = None
+    beta_decay: tuple[int, int] | None = None
     normalize_reward: bool = False
     refit_every: int = 50
     epoch_steps: int = 1024
@@ -255,6 +265,7 @@ class TrainConfig:
                 raise TrainingError(f"{name} is a number of search iterations, at least 1 (or none), got {v!r}")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**32:
             raise TrainingError(f"seed must be a whole number from 0 to {2**32 - 1}, got {self.seed!r}")
+        self._check_beta_schedule()
         if METHODS[self.method].tree_source is not None and not (self.discovery_seconds > 0 and self.refit_seconds > 0):
             raise TrainingError(f"method {self.method} searches for its tree: discovery_seconds and refit_seconds "
                                 f"must be above 0, got {self.discovery_seconds:g} and {self.refit_seconds:g}")
@@ -283,6 +294,33 @@ class TrainConfig:
         if METHODS[self.method].tree_source is not None or METHODS[self.method].gail_reward:
             if self.warmup_steps < 1:
                 raise TrainingError(f"method {self.method} needs warmup_steps >= 1 to fill the policy buffer")
+
+    def _check_beta_schedule(self) -> None:
+        if (self.beta_final is None) != (self.beta_decay is None):
+            raise TrainingError("beta_final and beta_decay go together: give both (a schedule) or neither, got "
+                                f"beta_final={self.beta_final!r}, beta_decay={self.beta_decay!r}")
+        if self.beta_final is None:
+            return
+        v = self.beta_final
+        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise TrainingError(f"beta_final must be a non-negative number, got {v!r}")
+        decay = self.beta_decay
+        if (not isinstance(decay, list | tuple) or len(decay) != 2
+                or any(isinstance(x, bool) or not isinstance(x, int) for x in decay) or not 0 <= decay[0] < decay[1]):
+            raise TrainingError(f"beta_decay is (start, end) in steps with 0 <= start < end, got {decay!r}")
+        # Stored as a JSON list; a tuple here, so that a config read back compares equal.
+        object.__setattr__(self, "beta_decay", (int(decay[0]), int(decay[1])))
+
+    def beta_at(self, step: int) -> float:
+        """The bonus weight at ``step``: ``beta``, or the schedule's value (``beta_final``)."""
+        if self.beta_final is None or self.beta_decay is None:
+            return self.beta
+        start, end = self.beta_decay
+        if step <= start:
+            return self.beta
+        if step >= end:
+            return self.beta_final
+        return self.beta + (self.beta_final - self.beta) * (step - start) / (end - start)
 
     def to_dict(self) -> dict[str, Any]:
         """A JSON-able dict (:meth:`from_dict` inverts it)."""
@@ -313,7 +351,7 @@ class TrainConfig:
         m = METHODS[self.method]
         unused: set[str] = {"checkpoint_every"}
         if not m.symbolic_bonus:
-            unused |= {"beta", "bonus_statistics"}
+            unused |= {"beta", "beta_final", "beta_decay", "bonus_statistics"}
         if not m.explanations:
             unused |= {"explanation_statistics", "explanation_gate"}
         if not m.needs_tree:
@@ -617,7 +655,7 @@ class TrainingLoop:
             top = NormalizeReward(rec, gamma=0.99)  # the agents' discount, as for the bonus
             self.reward_normalizers.append(top)
         if self.method.needs_tree:
-            top = SymbolicRewardWrapper(top, None, **self.method.wrapper_kwargs(cfg.beta))
+            top = SymbolicRewardWrapper(top, None, **self.method.wrapper_kwargs(cfg.beta_at(0)))
             self.reward_wrappers.append(top)
         elif self.method.gail_reward:
             top = GailRewardWrapper(top)
@@ -1099,6 +1137,7 @@ class TrainingLoop:
             for w in self.gail_wrappers:
                 w.set_cost(cost)
         self._log_metrics(extra)
+        self._apply_beta()  # after the row, which names the weight that paid this epoch
         if rollouts and cfg.snapshot_every and self._epoch >= self._next_snapshot:
             self._next_snapshot = self._epoch + cfg.snapshot_every
             self._snapshot(rollouts[-1])
@@ -1117,6 +1156,14 @@ class TrainingLoop:
         self._drain_commands()
         self._wait_while_paused()
 
+    def _apply_beta(self) -> None:
+        """The schedule's bonus weight at this step, in every environment (no schedule: nothing)."""
+        if self.config.beta_final is None or not self.method.symbolic_bonus:
+            return
+        beta = self.config.beta_at(self.step)
+        for w in self.reward_wrappers:
+            w.beta = beta
+
     def _log_metrics(self, extra: dict[str, float]) -> None:
         step = self.step
         elapsed = time.perf_counter() - self._epoch_t0
@@ -1129,6 +1176,8 @@ class TrainingLoop:
             "fps": (step - self._epoch_step0) / elapsed if elapsed > 0 else None,
             "episodes": sum(rec.episodes for rec in self.recorders),
         }
+        if self.config.beta_final is not None and self.method.symbolic_bonus:
+            values["beta"] = self.reward_wrappers[0].beta
         if episodes:
             values["task_return"] = float(np.mean([e[0] for e in episodes]))
             values["dense_return"] = float(np.mean([e[1] for e in episodes]))
@@ -1411,6 +1460,7 @@ class TrainingLoop:
                 # Commands held during stages 1 and 2 act before the first agent step.
                 self._between_steps()
             if remaining > 0 and not self._stop:
+                self._apply_beta()  # a resumed run continues its schedule where it stopped
                 self._epoch_t0, self._epoch_step0 = time.perf_counter(), self.step
                 self.model.learn(remaining, callback=_Callback(self), reset_num_timesteps=False, progress_bar=False)
             reason = "stopped" if self._stop else "done"
