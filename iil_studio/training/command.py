@@ -96,14 +96,12 @@ _FLAGS = {"discovery_mode": "--flat", "normalize_reward": "--normalize-reward", 
 def config_from_args(args: argparse.Namespace) -> dict[str, Any]:
     """The training settings given on the command line (only those given)."""
     out: dict[str, Any] = {}
-    for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "refit_every", "discovery_seconds",
+    for name in ("env", "method", "steps", "seed", "algo", "n_envs", "beta", "beta_final", "refit_every", "discovery_seconds",
                  "refit_seconds", "discovery_iterations", "refit_iterations", "explanation_statistics",
                  "bonus_statistics", "reward_inputs", "swap_margin", "gradient_penalty"):
         v = getattr(args, name, None)
         if v is not None:
             out[name] = v
-    if getattr(args, "beta_final", None) is not None:
-        out["beta_final"] = args.beta_final
     if getattr(args, "beta_decay", None) is not None:
         out["beta_decay"] = tuple(args.beta_decay)
     if getattr(args, "flat", False):
