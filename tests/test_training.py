@@ -1182,6 +1182,12 @@ def test_bench_grid_writes_table_curves_and_json(tmp_path):
         path.write_text(json.dumps(stored))
     assert main(args) == 0
     assert main([*args, "--normalize-reward"]) == 2
+    # Rollout snapshots (on for `train` sessions, off in a grid) cannot change a run: such a session is reused.
+    for path in (out / "sessions").glob("*/session.json"):
+        stored = json.loads(path.read_text())
+        stored["config"]["snapshot_every"] = 1
+        path.write_text(json.dumps(stored))
+    assert main(args) == 0
     # PPO never reads beta: its sessions serve a grid at another beta, untouched.
     before = {p: p.read_bytes() for p in (out / "sessions").glob("*/session.json")}
     assert main([*args, "--beta", "0.05"]) == 0
@@ -1214,8 +1220,10 @@ def test_outcome_settings_drop_only_what_cannot_change_the_run():
     assert "beta" not in ppo.outcome_settings() and "refit_every" not in ppo.outcome_settings()
     assert "warmup_steps" not in ppo.outcome_settings() and "normalize_reward" in ppo.outcome_settings()
     assert iil_r.outcome_settings() == {k: v for k, v in iil_r.to_dict().items()
-                                        if k not in ("checkpoint_every", "explanation_statistics", "explanation_gate")}
+                                        if k not in ("checkpoint_every", "snapshot_every", "explanation_statistics",
+                                                     "explanation_gate")}
     assert TrainConfig(env=PENDULUM, method="iil-r", checkpoint_every=0).outcome_settings() == iil_r.outcome_settings()
+    assert TrainConfig(env=PENDULUM, method="iil-r", snapshot_every=0).outcome_settings() == iil_r.outcome_settings()
     assert "beta" not in iil_e.outcome_settings() and "refit_every" in iil_e.outcome_settings()
     assert "refit_rounds" in gail.outcome_settings() and "discovery_seconds" not in gail.outcome_settings()
     assert TrainConfig(env=PENDULUM, method="ppo", beta=0.05).outcome_settings() == ppo.outcome_settings()

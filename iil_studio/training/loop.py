@@ -342,14 +342,16 @@ class TrainConfig:
 
     def outcome_settings(self) -> dict[str, Any]:
         """:meth:`to_dict` less the settings this run's method never reads (PPO has no
-        ``beta``, no discriminator and no refits) and less how often it saves a checkpoint, so
-        that runs which must train alike compare equal: the bench reuses a PPO session whatever
-        ``--beta`` the grid asks for.
+        ``beta``, no discriminator and no refits) and less how often it saves a checkpoint or a
+        rollout snapshot (a snapshot evaluates the tree on a rollout already collected and draws
+        no random number), so that runs which must train alike compare equal: the bench reuses a
+        PPO session whatever ``--beta`` the grid asks for, and a ``train`` session (snapshots on)
+        resumed to the grid's steps.
 
         :return: the settings that can change what this run does.
         """
         m = METHODS[self.method]
-        unused: set[str] = {"checkpoint_every"}
+        unused: set[str] = {"checkpoint_every", "snapshot_every"}
         if not m.symbolic_bonus:
             unused |= {"beta", "beta_final", "beta_decay", "bonus_statistics"}
         if not m.explanations:
